@@ -1,0 +1,100 @@
+"""Stage 3, direction of movement (§4.1, Fig. 5), and the move p = p^0 + v dt (§4).
+
+Three 3x3 regions in front of the drop, relative to gravity (+y): ahead-left,
+ahead and ahead-right. The paper does not say how far ahead (NOTES.md); dropsim puts
+their centres at (dx, dy) = (-3, d), (0, d), (3, d) cells from the drop's cell with
+d = ceil(r) + 2 (r the drop's stamp radius), so each block lies just beyond the
+rim and does not count the drop's own water. The drop moves towards the centre of
+
+1. the region with the most water (sum of H over its 9 cells), if any has water;
+2. else the region with the highest affinity (sum over its 9 cells);
+3. else (no difference in affinity) a region drawn uniformly at random,
+
+and v = s w with w the unit vector to that centre. Cells beyond the pane count as
+dry with zero affinity. In ``relaxed_direction`` mode the choice is a softmax over
+the three regions' normalised scores at ``Params.direction_temperature`` (the random
+tie-break becomes an even split); as the temperature goes to 0 it tends to the hard
+choice.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from dropsim import _util
+from dropsim.stages.heightmap import drop_radius
+from dropsim.types import Params, SimConfig, State
+
+REGION_DX = (-3, 0, 3)
+
+
+def region_cells(pos: jax.Array, radius: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+  """The three regions in front of each particle.
+
+  Args:
+    pos: (n, 2) float32 cells.
+    radius: (n,) float32 stamp radius, cells.
+
+  Returns:
+    xs, ys: (n, 3, 9) int32 cell coordinates of the 3 regions' 9 cells;
+    centre: (n, 3, 2) float32 offsets of the region centres from the drop's cell.
+  """
+  cell = jnp.round(jax.lax.stop_gradient(pos)).astype(jnp.int32)
+  ahead = jnp.ceil(jax.lax.stop_gradient(radius)).astype(jnp.int32) + 2
+  dx = jnp.array(REGION_DX, jnp.int32)
+  ox, oy = jnp.meshgrid(jnp.arange(-1, 2), jnp.arange(-1, 2), indexing="xy")
+  ox, oy = ox.reshape(-1), oy.reshape(-1)
+  xs = cell[:, 0, None, None] + dx[None, :, None] + ox[None, None, :]
+  ys = cell[:, 1, None, None] + ahead[:, None, None] + oy[None, None, :]
+  centre = jnp.stack([jnp.broadcast_to(dx, ahead.shape + (3,)),
+                      jnp.broadcast_to(ahead[:, None], ahead.shape + (3,))], axis=-1)
+  return xs, ys, centre.astype(jnp.float32)
+
+
+def _sum_regions(grid: jax.Array, xs: jax.Array, ys: jax.Array) -> jax.Array:
+  h, w = grid.shape
+  inside = (xs >= 0) & (xs < w) & (ys >= 0) & (ys < h)
+  flat = jnp.where(inside, ys * w + xs, h * w)
+  values = grid.reshape(-1).at[flat].get(mode="fill", fill_value=0.0)
+  return jnp.sum(values, axis=-1)
+
+
+def choose_direction(config: SimConfig, params: Params, state: State) -> State:
+  """Turns v~ into v = s w and moves the particles: p <- p + v dt.
+
+  ``prev_pos`` records where each particle was, for the trail (§5.4). Resting
+  particles (s = 0) stay where they are. Random tie-breaks come from
+  ``stage_key(key, step, DIRECTION)``.
+
+  Gradients: the speed s carries them in both modes; in the hard mode the region
+  choice is an integer (stop-gradient); in the relaxed mode they reach the height
+  and affinity maps through the softmax.
+  """
+  p = state.particles
+  speed = _util.safe_norm(p.vel)
+  radius = drop_radius(config, params, p.mass, jnp.ones_like(p.n_hemispheres))
+  xs, ys, centre = region_cells(p.pos, radius)
+  water = _sum_regions(state.height, xs, ys)  # (n, 3)
+  affinity = _sum_regions(state.affinity, xs, ys)
+  unit = centre / jnp.linalg.norm(centre, axis=-1, keepdims=True)  # (n, 3, 2)
+
+  has_water = jnp.max(water, axis=-1) > 0
+  distinct = jnp.max(affinity, axis=-1) > jnp.min(affinity, axis=-1)
+  if config.relaxed_direction:
+    score = jnp.where(has_water[:, None], water, affinity)
+    scale = jnp.max(jnp.abs(score), axis=-1, keepdims=True)
+    score = score / jnp.where(scale > 0, scale, 1.0)
+    weights = jax.nn.softmax(score / params.direction_temperature, axis=-1)
+    w = jnp.sum(weights[..., None] * unit, axis=1)
+    w = w / _util.safe_norm(w)[:, None]
+  else:
+    words = _util.random_words(_util.stage_key(state.key, state.step, _util.DIRECTION),
+                               speed.shape)
+    random_choice = _util.small_ints(words, 3, 1)[:, 0]
+    choice = jnp.where(has_water, jnp.argmax(water, axis=-1),
+                       jnp.where(distinct, jnp.argmax(affinity, axis=-1), random_choice))
+    w = jnp.take_along_axis(unit, choice[:, None, None], axis=1)[:, 0]
+  vel = speed[:, None] * w
+  pos = p.pos + vel * params.dt
+  return state.replace(particles=p.replace(vel=vel, prev_pos=p.pos, pos=pos))

@@ -1,0 +1,209 @@
+"""Stage 6, height map and ID map (§5, §5.1, §5.3, §5.4).
+
+Every live particle stamps its shape into the height map H with the max rule of §5.1
+("H(x, y) is set to sqrt(r^2 - |p - p_i|^2) if that is positive and larger than the
+current value"), and the ID map records, for each covered cell, which particle's
+stamp is highest there. Shapes:
+
+* a moving particle is a hemisphere of radius r = cbrt(3 m / (2 pi rho)) (§5.1) swept
+  along the segment from p_i^0 to p_i: every cell the particle crosses in the step
+  gets water, so fast particles leave no gaps (§5.4's line rasterisation, done as a
+  capsule; its radius is at least 0.75 cells so that every cell the segment passes
+  through is covered even for tiny drops);
+* a resting particle is the union of its N hemispheres of radius
+  r = cbrt(3 m / (2 pi rho N)) at p + offsets (§5.3, with the corrected formula of
+  NOTES.md).
+
+Radii are converted to cells and capped at ``config.max_radius`` (the particle keeps
+its exact mass). The ID map is rebuilt from this step's stamps only: trails carry no
+ID (docs/paper.md).
+
+Speed: each particle stamps one fixed ``window x window`` block, and the height and
+ID maps come from a single scatter-max of packed keys: the top bits of a key are the
+stamp height's float32 bits (positive floats order like their bit patterns), the low
+``config.id_bits`` bits the particle slot. Stamp heights are therefore rounded down
+to 23 - id_bits mantissa bits (relative 2^-(23 - id_bits), 6e-5 at capacity 512).
+Gradients reach the winning stamp of each cell through a custom JVP.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+
+from dropsim import _util
+from dropsim.types import Params, Particles, SimConfig, State
+
+MIN_TRAIL_RADIUS = 0.75  # cells; > sqrt(2)/2, the farthest a crossed cell's centre lies
+
+
+def drop_radius(config: SimConfig, params: Params, mass: jax.Array,
+                n_hemispheres: jax.Array) -> jax.Array:
+  """Radius of each of a drop's hemispheres, cells: cbrt(3 m / (2 pi rho N)) / l.
+
+  Args:
+    mass: (n,) kg. n_hemispheres: (n,) int, N >= 1 (0 is read as 1).
+
+  Returns:
+    (n,) float32 cells, capped at ``config.max_radius``; 0 where mass <= 0.
+  """
+  n = jnp.maximum(n_hemispheres, 1).astype(jnp.float32)
+  radius_m = _util.safe_cbrt(3.0 * mass / (2.0 * math.pi * params.rho * n))
+  return jnp.minimum(radius_m / config.cell_size, config.max_radius)
+
+
+def stamp_primitives(config: SimConfig, params: Params, p: Particles):
+  """The capsules each particle stamps, as (start, end, radius).
+
+  Returns:
+    start, end: (n, max_hemispheres, 2) float32 cells; radius: (n, max_hemispheres)
+    float32 cells (0 for unused primitives and dead particles).
+  """
+  moving = p.n_hemispheres == 0
+  radius = drop_radius(config, params, p.mass, p.n_hemispheres)
+  radius = jnp.where(p.alive, radius, 0.0)
+  centres = p.pos[:, None, :] + p.offsets  # resting hemispheres (offsets 0 if moving)
+  start = centres.at[:, 0].set(jnp.where(moving[:, None], p.prev_pos, p.pos))
+  used = jnp.arange(config.max_hemispheres)[None, :] < jnp.maximum(p.n_hemispheres, 1)[:, None]
+  head = jnp.where(moving & p.alive, jnp.maximum(radius, MIN_TRAIL_RADIUS), radius)
+  radii = jnp.where(used, radius[:, None], 0.0).at[:, 0].set(head)
+  return start, centres, radii
+
+
+def window_origin(config: SimConfig, start: jax.Array, end: jax.Array,
+                  radii: jax.Array) -> jax.Array:
+  """(n, 2) int32 top-left cell (x, y) of each particle's stamping window.
+
+  The window is centred on the bounding box of the used primitives' centres; origins
+  are clamped to the padded scratch grid.
+  """
+  used = (radii > 0)[..., None]
+  pts = jnp.concatenate([start, end], axis=1)
+  used2 = jnp.concatenate([used, used], axis=1)
+  lo = jnp.min(jnp.where(used2, pts, jnp.inf), axis=1)
+  hi = jnp.max(jnp.where(used2, pts, -jnp.inf), axis=1)
+  centre = jnp.where(jnp.isfinite(lo), 0.5 * (lo + hi), 0.0)
+  origin = jnp.floor(jax.lax.stop_gradient(centre)).astype(jnp.int32) - math.ceil(
+      config.window_reach)
+  limit = jnp.array([config.width, config.height]) + config.pad - config.window - 2
+  return jnp.clip(origin, -config.pad + 2, limit)
+
+
+def window_heights(config: SimConfig, start, end, radii, origin):
+  """Stamp heights of every cell of every window.
+
+  Returns:
+    (n, window, window) float32 cells, indexed [particle, y, x]: sqrt of the max
+    over primitives of r^2 - d^2, d the distance from the cell centre to the
+    primitive's segment (sqrt is monotonic, so one sqrt serves all primitives).
+  """
+  s = config.window
+  ar = jnp.arange(s, dtype=jnp.float32)[None, :]
+  cx = origin[:, 0, None].astype(jnp.float32) + ar  # (n, s) cell centres, x
+  cy = origin[:, 1, None].astype(jnp.float32) + ar  # (n, s) cell centres, y
+  col = lambda v: v[:, None, None]
+  # Primitive 0, the capsule from start to end (a disc when they coincide).
+  a, seg, r = start[:, 0], end[:, 0] - start[:, 0], radii[:, 0]
+  seg2 = jnp.sum(seg * seg, axis=-1)
+  inv = jnp.where(seg2 > 0, 1.0 / jnp.where(seg2 > 0, seg2, 1.0), 0.0)
+  rx = (cx - a[:, 0, None])[:, None, :]  # (n, 1, s)
+  ry = (cy - a[:, 1, None])[:, :, None]  # (n, s, 1)
+  t = jnp.clip((rx * col(seg[:, 0]) + ry * col(seg[:, 1])) * col(inv), 0.0, 1.0)
+  dx, dy = rx - t * col(seg[:, 0]), ry - t * col(seg[:, 1])
+  q = col(r * r) - dx * dx - dy * dy
+  # Primitives 1.., discs: the squared distance separates into x and y parts.
+  for j in range(1, start.shape[1]):  # static: max_hemispheres - 1 discs
+    b, r = end[:, j], radii[:, j]
+    qx = (r * r)[:, None] - (cx - b[:, 0, None]) ** 2  # (n, s)
+    qy = (cy - b[:, 1, None]) ** 2
+    q = jnp.maximum(q, qx[:, None, :] - qy[:, :, None])
+  return _util.safe_sqrt(q)
+
+
+def _quantise_bits(config: SimConfig, h: jax.Array) -> jax.Array:
+  mask = (1 << config.id_bits) - 1
+  return jax.lax.bitcast_convert_type(h, jnp.int32) & ~mask
+
+
+# One scatter/gather element is a whole window row: ``window`` contiguous cells of
+# the flat padded grid. Besides being 2x faster than scattering single cells, this
+# form is exact: XLA's CPU scatter-max over single flat indices was seen to lose
+# updates where windows overlap (tests/test_heightmap.py compares with NumPy).
+_ROWS = jax.lax.ScatterDimensionNumbers(
+    update_window_dims=(1,), inserted_window_dims=(), scatter_dims_to_operand_dims=(0,))
+_ROWS_GATHER = jax.lax.GatherDimensionNumbers(
+    offset_dims=(1,), collapsed_slice_dims=(), start_index_map=(0,))
+_IN_BOUNDS = jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS
+
+
+def _scatter_rows(op, grid, row_start, rows):
+  return op(grid, row_start, rows, _ROWS, indices_are_sorted=False,
+            unique_indices=False, mode=_IN_BOUNDS)
+
+
+def _gather_rows(grid, row_start, width):
+  return jax.lax.gather(grid, row_start, _ROWS_GATHER, slice_sizes=(width,),
+                        mode=_IN_BOUNDS)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _decode_heights(mask, h_rows, key_grid, row_start, keys):
+  """Stamp heights from the packed key grid; the JVP follows each cell's winner."""
+  del h_rows, row_start, keys
+  bits = key_grid & ~mask
+  return jnp.where(key_grid >= 0, jax.lax.bitcast_convert_type(bits, jnp.float32), 0.0)
+
+
+@_decode_heights.defjvp
+def _decode_heights_jvp(mask, primals, tangents):
+  h_rows, key_grid, row_start, keys = primals
+  out = _decode_heights(mask, h_rows, key_grid, row_start, keys)
+  won = _gather_rows(key_grid, row_start, keys.shape[1]) == keys
+  dh = _scatter_rows(jax.lax.scatter_add, jnp.zeros(key_grid.shape, h_rows.dtype),
+                     row_start, jnp.where(won, tangents[0], 0.0))
+  return out, dh
+
+
+def stamp(config: SimConfig, h_win: jax.Array, origin: jax.Array):
+  """Scatters the windows into padded grids with the max rule.
+
+  Args:
+    h_win: (n, window, window) stamp heights, cells, [particle, y, x].
+    origin: (n, 2) int32 window corners (x, y).
+
+  Returns:
+    heights: (height, width) float32, the highest stamp of each cell (0 if none);
+    ids: (height, width) int32, the slot of that stamp, -1 if none.
+  """
+  n, s, _ = h_win.shape
+  pad = config.pad
+  hp, wp = config.height + 2 * pad, config.width + 2 * pad
+  mask = (1 << config.id_bits) - 1
+  bits = _quantise_bits(config, jax.lax.stop_gradient(h_win))
+  slot = jnp.arange(n, dtype=jnp.int32)[:, None, None]
+  keys = jnp.where(bits > 0, bits | slot, -1).reshape(n * s, s)
+  ys = origin[:, 1, None] + pad + jnp.arange(s, dtype=jnp.int32)[None, :]  # (n, s)
+  row_start = (ys * wp + origin[:, 0, None] + pad).reshape(n * s, 1)
+  key_grid = _scatter_rows(jax.lax.scatter_max, jnp.full((hp * wp,), -1, jnp.int32),
+                           row_start, keys)
+  heights = _decode_heights(mask, h_win.reshape(n * s, s), key_grid, row_start, keys)
+  crop = lambda g: g.reshape(hp, wp)[pad:pad + config.height, pad:pad + config.width]
+  key_grid = crop(key_grid)
+  ids = jnp.where(key_grid >= 0, key_grid & mask, -1)
+  return crop(heights), ids
+
+
+def compute_height_map(config: SimConfig, params: Params, state: State) -> State:
+  """Stamps every live particle into H (max rule) and rebuilds the ID map.
+
+  Differentiable in masses, positions (through the distances) and the previous H;
+  the winner of each cell and the window placement are stop-gradient.
+  """
+  start, end, radii = stamp_primitives(config, params, state.particles)
+  origin = window_origin(config, start, end, radii)
+  h_win = window_heights(config, start, end, radii, origin)
+  heights, ids = stamp(config, h_win, origin)
+  return state.replace(height=jnp.maximum(state.height, heights), ids=ids)

@@ -1,0 +1,158 @@
+"""Stage 8, merging through the ID map (§6, Figs. 12-15).
+
+Two drops i0, i1 touch when their regions overlap or are adjacent: cells (x0, y0),
+(x1, y1) with I(x0, y0) = i0, I(x1, y1) = i1, |x0 - x1| <= 1 and |y0 - y1| <= 1. All
+drops that touch, directly or through others, merge in the same step ("similarly, we
+can handle the merging of multiple water drops"): connected components of the contact
+graph. The new drop has the summed mass, velocity mu * (sum m v) / (sum m) and the
+position of the lowest member (largest y; ties: lowest slot).
+
+How it is computed, without a Python loop or a grid-wide edge list:
+
+* contacts: each particle reads the ID map in its own stamping window plus a
+  one-cell rim, dilates the cells it owns by one cell (8-adjacency), and keeps the
+  up to ``max_contacts`` smallest other IDs found there. Overlap is contained in
+  this test wherever the smaller drop owns a cell; a drop covered completely by a
+  larger one owns no cell, so each particle also reports the owner of the cell
+  under its centre.
+* components: min-label propagation over those contact lists, symmetrised by a
+  scatter-min and sped up by pointer jumping, in a ``while_loop`` over
+  capacity-sized arrays only (a few iterations: O(log) in the size of a cluster).
+
+Settled here (docs/paper.md): the merged particle lives in the lowest member's slot
+and takes the identity (serial ``id``, ``tau``, ``parent``) of the heaviest member,
+the drop that absorbs the others (§7.1: "one is absorbed by another"), so a flow that
+picks up a raindrop keeps its residual timer. A residual droplet never merges with its
+parent (the flow that left it), so it is not swallowed straight back.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from dropsim.stages.heightmap import stamp_primitives, window_origin
+from dropsim.types import Params, SimConfig, State
+
+
+def find_contacts(config: SimConfig, params: Params, state: State):
+  """Touching drops of each particle, read from the ID map.
+
+  Returns:
+    contacts: (capacity, max_contacts + 1) int32 slots, ``capacity`` where unused;
+    overflow: (capacity,) bool, more contacts than ``max_contacts`` were seen.
+  """
+  p = state.particles
+  n = config.capacity
+  rim = config.window + 2
+  start, end, radii = stamp_primitives(config, params, p)
+  origin = window_origin(config, start, end, radii) - 1
+  h, w = config.height, config.width
+  pad = config.pad
+  padded = jnp.pad(state.ids, pad, constant_values=-1)
+  owner = jax.vmap(lambda o: jax.lax.dynamic_slice(padded, (o[1] + pad, o[0] + pad),
+                                                   (rim, rim)))(origin)
+  # (rim, rim, capacity): particles on the minor axis, so the shifts and the
+  # reductions below vectorise over particles.
+  owner = jnp.transpose(owner, (1, 2, 0))
+  slot = jnp.arange(n, dtype=jnp.int32)
+  own = jnp.pad(owner == slot, ((1, 1), (1, 1), (0, 0)))
+  rows = own[:-2] | own[1:-1] | own[2:]
+  near = rows[:, :-2] | rows[:, 1:-1] | rows[:, 2:]  # 3x3 dilation
+  cand = jnp.where(near & (owner >= 0) & (owner != slot), owner, n).reshape(-1, n)
+  found = []
+  last = jnp.full((n,), -1, jnp.int32)
+  for _ in range(config.max_contacts):
+    last = jnp.min(jnp.where(cand > last, cand, n), axis=0)
+    found.append(last)
+  overflow = jnp.any((cand > last) & (cand < n), axis=0)
+  cell = jnp.round(p.pos).astype(jnp.int32)
+  in_pane = (cell[:, 0] >= 0) & (cell[:, 0] < w) & (cell[:, 1] >= 0) & (cell[:, 1] < h)
+  under = state.ids.reshape(-1).at[jnp.where(in_pane, cell[:, 1] * w + cell[:, 0], h * w)
+                                   ].get(mode="fill", fill_value=-1)
+  found.append(jnp.where((under >= 0) & (under != slot), under, n))
+  contacts = jnp.stack(found, axis=1)
+  return jnp.where(p.alive[:, None], contacts, n), overflow & p.alive
+
+
+def connected_components(contacts: jax.Array, valid: jax.Array) -> jax.Array:
+  """Smallest slot of each particle's component of the (symmetrised) contact graph.
+
+  Args:
+    contacts: (n, k) int32 slots. valid: (n, k) bool, which entries are edges.
+
+  Returns:
+    (n,) int32 labels; particles without edges are their own label.
+  """
+  n = contacts.shape[0]
+  target = jnp.where(valid, contacts, n)  # n: dropped by the scatter below
+  safe = jnp.where(valid, contacts, 0)
+
+  def body(carry):
+    labels, _ = carry
+    pulled = jnp.min(jnp.where(valid, labels[safe], n), axis=1)
+    new = jnp.minimum(labels, pulled)
+    pushed = jnp.broadcast_to(new[:, None], target.shape)
+    new = new.at[target.reshape(-1)].min(pushed.reshape(-1), mode="drop")
+    new = new[new]
+    new = new[new]
+    return new, jnp.any(new != labels)
+
+  labels, _ = jax.lax.while_loop(lambda c: c[1], body,
+                                 (jnp.arange(n, dtype=jnp.int32), jnp.array(True)))
+  return labels
+
+
+def merge_drops(config: SimConfig, params: Params, state: State) -> State:
+  """Merges every connected group of touching drops into one particle.
+
+  Differentiable in the members' masses and velocities and in mu (sums); the group
+  structure is discrete (stop-gradient).
+  """
+  p = state.particles
+  n = config.capacity
+  contacts, overflow = find_contacts(config, params, state)
+  other = jnp.clip(contacts, 0, n - 1)
+  valid = (contacts < n) & p.alive[:, None] & p.alive[other]
+  # A residual droplet and the flow that left it never merge (§4.2, docs/paper.md).
+  # Live serials are >= 0 and parent is -1 for non-residuals, so -1 never matches.
+  kin = (p.parent[:, None] == p.id[other]) | (p.parent[other] == p.id[:, None])
+  valid = valid & ~kin
+  root = connected_components(contacts, valid)
+
+  seg = lambda x, op: op(x, root, num_segments=n)
+  slots = jnp.arange(n, dtype=jnp.int32)
+  size = seg(p.alive.astype(jnp.int32), jax.ops.segment_sum)
+  grouped = p.alive & (size[root] > 1)
+  y = jnp.where(p.alive, p.pos[:, 1], -jnp.inf)
+  lowest = seg(jnp.where(p.alive & (y == seg(y, jax.ops.segment_max)[root]), slots, n),
+               jax.ops.segment_min)
+  mass = jnp.where(p.alive, p.mass, 0.0)
+  heaviest = seg(jnp.where(p.alive & (mass == seg(mass, jax.ops.segment_max)[root]),
+                           slots, n), jax.ops.segment_min)
+  total = seg(mass, jax.ops.segment_sum)
+  momentum = seg(mass[:, None] * p.vel, jax.ops.segment_sum)
+
+  survivor = grouped & (slots == lowest[root])
+  absorbed = grouped & ~survivor
+  r = root
+  h = jnp.clip(heaviest[r], 0, n - 1)
+  safe_total = jnp.where(survivor, total[r], 1.0)
+  pick = lambda new, old: jnp.where(survivor.reshape((-1,) + (1,) * (old.ndim - 1)),
+                                    new, old)
+  particles = p.replace(
+      mass=jnp.where(absorbed, 0.0, pick(total[r], p.mass)),
+      vel=jnp.where(absorbed[:, None], 0.0,
+                    pick(params.mu * momentum[r] / safe_total[:, None], p.vel)),
+      id=pick(p.id[h], p.id), tau=pick(p.tau[h], p.tau), parent=pick(p.parent[h], p.parent),
+      residual=p.residual & ~grouped,
+      n_hemispheres=jnp.where(grouped, 0, p.n_hemispheres),
+      offsets=jnp.where(grouped[:, None, None], 0.0, p.offsets),
+      alive=p.alive & ~absorbed)
+
+  new_slot = jnp.where(grouped, lowest[root], slots)
+  ids = jnp.where(state.ids >= 0, new_slot[jnp.maximum(state.ids, 0)], -1)
+  stats = state.stats.replace(
+      merges=state.stats.merges + jnp.sum(absorbed, dtype=jnp.int32),
+      contact_overflow=state.stats.contact_overflow + jnp.any(overflow).astype(jnp.int32))
+  return state.replace(particles=particles, ids=ids, stats=stats)

@@ -1,0 +1,43 @@
+"""Stage 1, rain: new particles at random places each step (§4).
+
+"In each time step, we generate the particles randomly on the surface. Approximately
+80% of the newly created particles have masses that are less than m_static." The
+paper gives no rate; dropsim draws Binomial(K, spawn_rate * dt / K) new drops per step
+from K = ``config.max_new_drops`` candidates (mean ``spawn_rate * dt``, close to
+Poisson for small rates), uniformly over the pane, with masses from a normal
+distribution clipped to [rain_mass_min, rain_mass_max] (NOTES.md: normal(34 mg,
+16 mg) clipped to [1, 240] mg, with m_static at its 80th percentile).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from dropsim import _util
+from dropsim.state import spawn_particles
+from dropsim.types import Params, SimConfig, State
+
+
+def rain(config: SimConfig, params: Params, state: State) -> State:
+  """Adds this step's new drops; full capacity refuses them into ``ledger.refused``.
+
+  Random numbers come from ``stage_key(state.key, state.step, RAIN)``. Not
+  differentiable in the number or place of drops (discrete draws); the masses
+  carry gradients with respect to the mass distribution's parameters.
+  """
+  k = config.max_new_drops
+  words = _util.random_words(_util.stage_key(state.key, state.step, _util.RAIN), (5, k))
+  p_spawn = jnp.clip(params.spawn_rate * params.dt / k, 0.0, 1.0)
+  spawn = _util.unit_float(words[0]) < jax.lax.stop_gradient(p_spawn)
+  extent = jnp.array([config.width, config.height], jnp.float32)
+  pos = _util.unit_float(words[1:3]).T * extent - 0.5
+  normal = _util.normal_from_words(words[3], words[4])
+  mass = params.rain_mass_mean + params.rain_mass_std * normal
+  mass = jnp.clip(mass, params.rain_mass_min, params.rain_mass_max)
+  particles, next_id, granted = spawn_particles(
+      state.particles, state.next_id, spawn, pos, mass)
+  ledger = state.ledger.replace(
+      added=state.ledger.added + jnp.sum(jnp.where(spawn, mass, 0.0)),
+      refused=state.ledger.refused + jnp.sum(jnp.where(spawn & ~granted, mass, 0.0)))
+  return state.replace(particles=particles, next_id=next_id, ledger=ledger)

@@ -1,0 +1,150 @@
+"""Creating and filling states: ``init``, ``add_drops``, ``total_mass`` (§3, §4).
+
+Every function here is pure and works under ``jit``; ``init`` also under ``vmap`` over
+keys and over :class:`~dropsim.types.Params`.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from dropsim import _util
+from dropsim.types import Ledger, Params, Particles, SimConfig, State, Stats
+
+
+def empty_particles(config: SimConfig) -> Particles:
+  """All ``config.capacity`` slots free."""
+  n = config.capacity
+  zeros2 = jnp.zeros((n, 2), jnp.float32)
+  return Particles(
+      pos=zeros2, prev_pos=zeros2, vel=zeros2,
+      mass=jnp.zeros((n,), jnp.float32), tau=jnp.zeros((n,), jnp.float32),
+      id=jnp.full((n,), -1, jnp.int32), parent=jnp.full((n,), -1, jnp.int32),
+      residual=jnp.zeros((n,), bool), alive=jnp.zeros((n,), bool),
+      n_hemispheres=jnp.zeros((n,), jnp.int32),
+      offsets=jnp.zeros((n, config.max_hemispheres, 2), jnp.float32))
+
+
+def init(config: SimConfig, params: Params, key: jax.Array) -> State:
+  """A dry pane with no drops.
+
+  The affinity map is drawn once, uniform in [0, 1] per cell (§3), from
+  ``fold_in(key, AFFINITY)``; ``key`` is kept in the state and drives every later
+  random choice (``fold_in(key, step)``), so the same key gives the same run.
+
+  Args:
+    config: static configuration.
+    params: physical parameters (unused today; kept so ``init`` can be vmapped over
+      ``Params`` alongside ``step``).
+    key: a ``jax.random`` key (new-style typed keys and raw uint32 keys both work).
+
+  Returns:
+    A :class:`State` at step 0.
+  """
+  del params
+  affinity = jax.random.uniform(jax.random.fold_in(key, _util.AFFINITY),
+                                (config.height, config.width), jnp.float32)
+  zero = jnp.zeros((), jnp.float32)
+  izero = jnp.zeros((), jnp.int32)
+  return State(
+      particles=empty_particles(config),
+      height=jnp.zeros((config.height, config.width), jnp.float32),
+      ids=jnp.full((config.height, config.width), -1, jnp.int32),
+      affinity=affinity,
+      key=key,
+      step=izero,
+      next_id=izero,
+      ledger=Ledger(added=zero, left=zero, refused=zero),
+      stats=Stats(merges=izero, residuals=izero, residuals_blocked=izero,
+                  contact_overflow=izero))
+
+
+def spawn_particles(particles: Particles, next_id: jax.Array, want: jax.Array,
+                    pos: jax.Array, mass: jax.Array, vel: jax.Array | None = None,
+                    parent: jax.Array | None = None, residual: bool = False,
+                    ) -> tuple[Particles, jax.Array, jax.Array]:
+  """Writes new particles into free slots; requests that find none are refused.
+
+  Args:
+    particles: current particles.
+    next_id: () int32, first serial number to hand out.
+    want: (n,) bool, which of the n requests are real.
+    pos: (n, 2) float32 cells; mass: (n,) float32 kg; vel: (n, 2) cells/s or None
+      (at rest); parent: (n,) int32 serials or None (-1).
+    residual: whether the new particles are residual droplets.
+
+  Returns:
+    (particles, next_id, granted) where granted: (n,) bool marks the requests that
+    were written. Other slots are untouched.
+  """
+  n = want.shape[0]
+  slot, granted = _util.allocate_slots(particles.alive, want)
+  serial = next_id + jnp.cumsum(granted.astype(jnp.int32)) - 1
+  vel = jnp.zeros((n, 2), jnp.float32) if vel is None else vel
+  parent = jnp.full((n,), -1, jnp.int32) if parent is None else parent
+
+  def put(field, value):
+    return field.at[slot].set(value.astype(field.dtype), mode="drop")
+
+  p = particles
+  particles = p.replace(
+      pos=put(p.pos, pos), prev_pos=put(p.prev_pos, pos), vel=put(p.vel, vel),
+      mass=put(p.mass, mass), tau=put(p.tau, jnp.zeros((n,), jnp.float32)),
+      id=put(p.id, serial), parent=put(p.parent, parent),
+      residual=put(p.residual, jnp.full((n,), residual)),
+      alive=put(p.alive, jnp.ones((n,), bool)),
+      n_hemispheres=put(p.n_hemispheres, jnp.zeros((n,), jnp.int32)),
+      offsets=put(p.offsets, jnp.zeros((n,) + p.offsets.shape[1:], jnp.float32)))
+  return particles, next_id + jnp.sum(granted, dtype=jnp.int32), granted
+
+
+def add_drops(config: SimConfig, state: State, positions, masses,
+              velocities=None) -> State:
+  """Places drops by hand (scenarios, tests).
+
+  Args:
+    config: static configuration.
+    state: current state.
+    positions: (n, 2) float, (x, y) in cells, y down the pane.
+    masses: (n,) float, kg; must be > 0.
+    velocities: (n, 2) float cells/s, or None for drops at rest.
+
+  Returns:
+    The state with the drops written to free slots. Drops that find no free slot
+    are refused; their mass is booked in ``ledger.refused``. All masses are booked
+    in ``ledger.added``. Works under ``jit`` (n is static).
+  """
+  del config
+  positions = jnp.asarray(positions, jnp.float32)
+  masses = jnp.asarray(masses, jnp.float32)
+  if positions.ndim != 2 or positions.shape[-1] != 2:
+    raise ValueError(f"add_drops: positions must have shape (n, 2), got "
+                     f"{positions.shape}")
+  if masses.shape != positions.shape[:1]:
+    raise ValueError(f"add_drops: masses must have shape ({positions.shape[0]},) to "
+                     f"match positions, got {masses.shape}")
+  if velocities is not None:
+    velocities = jnp.asarray(velocities, jnp.float32)
+    if velocities.shape != positions.shape:
+      raise ValueError(f"add_drops: velocities must have shape {positions.shape}, "
+                       f"got {velocities.shape}")
+  want = masses > 0
+  particles, next_id, granted = spawn_particles(
+      state.particles, state.next_id, want, positions, masses, velocities)
+  added = jnp.sum(jnp.where(want, masses, 0.0))
+  refused = jnp.sum(jnp.where(want & ~granted, masses, 0.0))
+  ledger = state.ledger.replace(added=state.ledger.added + added,
+                                refused=state.ledger.refused + refused)
+  return state.replace(particles=particles, next_id=next_id, ledger=ledger)
+
+
+def total_mass(state: State) -> jax.Array:
+  """() float32, the mass in live particles, kg."""
+  p = state.particles
+  return jnp.sum(jnp.where(p.alive, p.mass, 0.0))
+
+
+def live_count(state: State) -> jax.Array:
+  """() int32, the number of live particles."""
+  return jnp.sum(state.particles.alive, dtype=jnp.int32)

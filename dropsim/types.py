@@ -1,0 +1,302 @@
+"""The three kinds of data in dropsim: static configuration, dynamic parameters, state.
+
+* :class:`SimConfig` is frozen and hashable. It fixes every array shape and every
+  Python branch of the step (grid size, particle capacity, window sizes, modes), so
+  ``jax.jit(dropsim.step, static_argnums=0)`` traces once per config.
+* :class:`Params` holds the physical constants as float32 arrays (scalars by default):
+  they can be ``vmap``-ped over and differentiated, and changing them never recompiles.
+* :class:`State` is the immutable evolving pytree: fixed-capacity particle arrays with
+  an ``alive`` mask, the grids (height map, ID map, affinity map), the PRNG key, the
+  step counter, the mass ledger and cumulative statistics.
+
+Units (one system, everywhere in dropsim)
+----------------------------------------
+SI for every physical quantity: mass in kg, time in s, density in kg/m^3, gravity in
+m/s^2. On the pane, lengths are measured in **cells** of ``SimConfig.cell_size``
+metres: positions, velocities (cells/s), radii and heights of the height map (cells).
+Conversions happen at one place each (``stages.heightmap.drop_radius`` for mass ->
+radius, ``stages.forces`` for gravity m/s^2 -> cells/s^2).
+
+Coordinates: ``pos[:, 0]`` is x (column, across the pane), ``pos[:, 1]`` is y (row,
+**down** the pane, along gravity). Cell ``(x, y)`` = ``grid[y, x]`` has its centre at
+integer coordinates ``(x, y)``. The paper restricts gravity to a grid axis (§7.1); so
+does dropsim: gravity points along +y.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+Array = jax.Array
+
+
+def _static(**kwargs: Any):
+  return dataclasses.field(metadata=dict(static=True), **kwargs)
+
+
+@dataclasses.dataclass(frozen=True)
+class SimConfig:
+  """Static, hashable configuration: everything that fixes a shape or a branch.
+
+  Attributes:
+    height: grid rows N (cells, down the pane).
+    width: grid columns M (cells, across the pane).
+    capacity: maximum number of live particles (drops and flow fronts).
+    cell_size: side of one grid cell, the paper's l, in metres.
+    max_radius: largest hemisphere radius that is stamped, in cells. Heavier drops
+      keep their mass (the particle is exact) but are drawn with this radius; it
+      sizes the per-particle stamping window.
+    max_step: largest displacement of a particle in one step, in cells. Speeds are
+      softly limited to ``max_step / dt`` (``stages.forces``); it sizes the trail
+      capsule of fast particles (§5.4).
+    max_hemispheres: most hemispheres in a resting drop's shape (§5.3: 5).
+    max_new_drops: rain candidates per step: the number of new drops per step is
+      Binomial(max_new_drops, spawn_rate * dt / max_new_drops) (§4).
+    max_contacts: distinct drops one particle can record touching in one step
+      (§6). Edges are symmetrised, so a contact is lost only if both ends
+      overflow; ``stats.contact_overflow`` counts the steps where one did.
+    relaxed_direction: if True the direction choice (§4.1) is a softmax over the
+      three regions with ``Params.direction_temperature`` instead of an argmax,
+      so gradients reach the water and affinity ahead (see docs/gradients.md).
+  """
+
+  height: int = 256
+  width: int = 256
+  capacity: int = 512
+  cell_size: float = 1e-3
+  max_radius: float = 5.0
+  max_step: int = 3
+  max_hemispheres: int = 5
+  max_new_drops: int = 8
+  max_contacts: int = 4
+  relaxed_direction: bool = False
+
+  def __post_init__(self):
+    for name in ("height", "width", "capacity", "max_step", "max_hemispheres",
+                 "max_new_drops", "max_contacts"):
+      value = getattr(self, name)
+      if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+        raise ValueError(f"SimConfig.{name} must be a positive int, got {value!r}")
+    if self.height < 3 or self.width < 3:
+      raise ValueError(f"SimConfig.height and width must be >= 3 cells, got "
+                       f"{self.height}x{self.width}")
+    if self.capacity > 2**20:
+      raise ValueError(f"SimConfig.capacity must be <= {2**20} (ID bits), got "
+                       f"{self.capacity}")
+    if not self.max_hemispheres <= 5:
+      raise ValueError("SimConfig.max_hemispheres must be in [1, 5] (§5.3 has 5 "
+                       f"directions), got {self.max_hemispheres}")
+    for name in ("cell_size", "max_radius"):
+      value = getattr(self, name)
+      if not isinstance(value, (int, float)) or isinstance(value, bool) or not value > 0:
+        raise ValueError(f"SimConfig.{name} must be a positive number, got {value!r}")
+    if not isinstance(self.relaxed_direction, bool):
+      raise ValueError("SimConfig.relaxed_direction must be a bool, got "
+                       f"{self.relaxed_direction!r}")
+
+  # Derived sizes -------------------------------------------------------------
+  @property
+  def id_bits(self) -> int:
+    """Bits of a packed stamp key that hold the particle slot (heightmap)."""
+    return max(1, math.ceil(math.log2(self.capacity)))
+
+  @property
+  def window_reach(self) -> float:
+    """Largest distance, in cells, from a window's centre to a stamped cell."""
+    return self.max_radius + max(self.max_step / 2, (self.max_hemispheres - 1) / 2)
+
+  @property
+  def window(self) -> int:
+    """Side, in cells, of the square stamping window of one particle."""
+    half = math.ceil(self.window_reach)
+    return 2 * half + 2
+
+  @property
+  def pad(self) -> int:
+    """Margin, in cells, of the padded scratch grids used for stamping."""
+    return self.window + self.max_step + 4
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Params:
+  """Dynamic physical parameters: float32 arrays, vmappable and differentiable.
+
+  Defaults follow the paper where it gives a value (dt, tau_max, beta, the
+  residual fraction range, eps_h) and ``../shared/paper/NOTES.md`` otherwise.
+  Units are SI; grid lengths in cells (see the module docstring).
+
+  Attributes:
+    gravity: magnitude of g along +y, m/s^2.
+    rho: density of water, kg/m^3 (the paper's rho = 1 in its own units).
+    m_static: mass above which a resting drop starts to move (§4), kg. The default
+      is the 80th percentile of the rain mass distribution, so about 80% of new
+      drops are lighter (§4).
+    dt: time step, s (§7: 0.005).
+    tau_max: residual period tau_max, s (Algorithm 1: 0.4).
+    beta: residual hazard constant beta of eq. (1) (§4.2: 3).
+    residual_min, residual_max: range of the residual fraction alpha (0.1, 0.3).
+    mu: merge speed-up of §6 (> 1 in the paper; value not given).
+    eps_h: smoothing cut-off, cells of height (§5.2: 0.01).
+    smoothing: weight of the 3x3 average in the smoothing operator (1 = paper).
+    erosion_rate: rate at which boundary cells lose height, 1/s; the fraction lost
+      per step is 1 - exp(-erosion_rate * dt) (§5.2, see docs/paper.md).
+    drain_rate: rate at which every cell's height decays, 1/s: the film left on the
+      glass drains and dries (an extension: without it trails never vanish at
+      these heights, docs/paper.md); restamped drops are unaffected.
+    spawn_rate: expected new drops per second on the whole pane (0: no rain).
+    rain_mass_mean, rain_mass_std: normal distribution of new drop masses, kg.
+    rain_mass_min, rain_mass_max: clip range of new drop masses, kg.
+    direction_temperature: softmax temperature of the relaxed direction mode
+      (dimensionless, scores are normalised per particle).
+  """
+
+  gravity: Array = 9.81
+  rho: Array = 1000.0
+  m_static: Array = 4.747e-5
+  dt: Array = 0.005
+  tau_max: Array = 0.4
+  beta: Array = 3.0
+  residual_min: Array = 0.1
+  residual_max: Array = 0.3
+  mu: Array = 1.2
+  eps_h: Array = 0.01
+  smoothing: Array = 1.0
+  erosion_rate: Array = 20.0
+  drain_rate: Array = 3.0
+  spawn_rate: Array = 100.0
+  rain_mass_mean: Array = 3.4e-5
+  rain_mass_std: Array = 1.6e-5
+  rain_mass_min: Array = 1e-6
+  rain_mass_max: Array = 2.4e-4
+  direction_temperature: Array = 0.1
+
+  def __post_init__(self):
+    # Leave tracers and batched arrays alone (vmap, grad); cast Python numbers.
+    for f in dataclasses.fields(self):
+      value = getattr(self, f.name)
+      if isinstance(value, (int, float)) and not isinstance(value, bool):
+        object.__setattr__(self, f.name, jnp.asarray(value, jnp.float32))
+
+  def replace(self, **changes) -> "Params":
+    return dataclasses.replace(self, **changes)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Particles:
+  """Fixed-capacity particle arrays (§4). Slot ``i`` is live iff ``alive[i]``.
+
+  Attributes:
+    pos: (capacity, 2) float32, (x, y) in cells, y along gravity.
+    prev_pos: (capacity, 2) float32, position before this step's move, cells
+      (the start of the trail segment rasterised by §5.4).
+    vel: (capacity, 2) float32, cells/s.
+    mass: (capacity,) float32, kg.
+    tau: (capacity,) float32, s since the last residual droplet (§4.2).
+    id: (capacity,) int32, serial number unique over the run (lineage).
+    parent: (capacity,) int32, serial of the flow that left this residual droplet,
+      -1 otherwise; a residual never merges with its parent (§6, docs/paper.md).
+    residual: (capacity,) bool, the particle is a residual droplet (§4.2, §5.2).
+    alive: (capacity,) bool mask.
+    n_hemispheres: (capacity,) int32, hemispheres of a resting drop's shape
+      (1..5, §5.3); 0 for moving drops and drops not yet shaped.
+    offsets: (capacity, max_hemispheres, 2) float32, hemisphere centres relative
+      to ``pos``, cells (§5.3, eq. 2); ``offsets[:, 0]`` is 0.
+  """
+
+  pos: Array
+  prev_pos: Array
+  vel: Array
+  mass: Array
+  tau: Array
+  id: Array
+  parent: Array
+  residual: Array
+  alive: Array
+  n_hemispheres: Array
+  offsets: Array
+
+  def replace(self, **changes) -> "Particles":
+    return dataclasses.replace(self, **changes)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Ledger:
+  """Where the mass went, cumulative, kg.
+
+  ``added == total_mass(state) + left + refused`` up to float32 rounding.
+
+  Attributes:
+    added: all mass that entered (rain and ``add_drops``).
+    left: mass of particles that ran off the pane.
+    refused: mass not admitted because the capacity was full.
+  """
+
+  added: Array
+  left: Array
+  refused: Array
+
+  def replace(self, **changes) -> "Ledger":
+    return dataclasses.replace(self, **changes)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Stats:
+  """Cumulative event counts (int32).
+
+  Attributes:
+    merges: particles absorbed into another by merging (§6); a merge of k drops
+      into one counts k - 1.
+    residuals: residual droplets emitted (§4.2).
+    residuals_blocked: residual droplets not emitted for want of a free slot.
+    contact_overflow: steps in which some particle touched more than
+      ``max_contacts`` others (those extra contacts waited a step).
+  """
+
+  merges: Array
+  residuals: Array
+  residuals_blocked: Array
+  contact_overflow: Array
+
+  def replace(self, **changes) -> "Stats":
+    return dataclasses.replace(self, **changes)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class State:
+  """The whole simulation state: an immutable pytree.
+
+  Attributes:
+    particles: :class:`Particles`.
+    height: (height, width) float32, the height map H in cells (§5).
+    ids: (height, width) int32, the ID map I (§5, §6): the slot of the particle
+      whose footprint covers the cell, -1 where no drop is. Trails carry no ID.
+    affinity: (height, width) float32 in [0, 1], affinity for water (§3).
+    key: the run's PRNG key. Per-step keys are ``fold_in(key, step)``.
+    step: int32 step counter.
+    next_id: int32, the next serial number for ``particles.id``.
+    ledger: :class:`Ledger`.
+    stats: :class:`Stats`.
+  """
+
+  particles: Particles
+  height: Array
+  ids: Array
+  affinity: Array
+  key: Array
+  step: Array
+  next_id: Array
+  ledger: Ledger
+  stats: Stats
+
+  def replace(self, **changes) -> "State":
+    return dataclasses.replace(self, **changes)
