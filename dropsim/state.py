@@ -37,12 +37,15 @@ def init(config: SimConfig, params: Params, key: jax.Array) -> State:
     config: static configuration.
     params: physical parameters (unused today; kept so ``init`` can be vmapped over
       ``Params`` alongside ``step``).
-    key: a ``jax.random`` key (new-style typed keys and raw uint32 keys both work).
+    key: a ``jax.random`` key: a typed key (``jax.random.key``) or raw uint32 key
+      data (``jax.random.PRNGKey``); the state stores the raw data.
 
   Returns:
     A :class:`State` at step 0.
   """
   del params
+  if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+    key = jax.random.key_data(key)  # raw uint32 words: a plain numeric pytree
   affinity = jax.random.uniform(jax.random.fold_in(key, _util.AFFINITY),
                                 (config.height, config.width), jnp.float32)
   zero = jnp.zeros((), jnp.float32)

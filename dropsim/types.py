@@ -281,7 +281,9 @@ class State:
     ids: (height, width) int32, the ID map I (§5, §6): the slot of the particle
       whose footprint covers the cell, -1 where no drop is. Trails carry no ID.
     affinity: (height, width) float32 in [0, 1], affinity for water (§3).
-    key: the run's PRNG key. Per-step keys are ``fold_in(key, step)``.
+    key: (2,) uint32, the run's PRNG key data (threefry). Per-step keys are
+      ``fold_in(key, step)``; stored raw so the state is a plain numeric pytree
+      (chex assertions, checkpoints, sharding).
     step: int32 step counter.
     next_id: int32, the next serial number for ``particles.id``.
     ledger: :class:`Ledger`.

@@ -10,7 +10,9 @@ positive acceleration and rests. Two settlements of open points (docs/paper.md):
   s <- v_max tanh(s / v_max) with v_max = max_step / dt cells/s, a terminal speed
   that keeps a particle within ``max_step`` cells per step (the size of the trail
   window, §5.4) and keeps gradients non-zero. At the default 1 mm cells and
-  dt = 5 ms, v_max = 0.6 m/s.
+  dt = 5 ms, v_max = 0.6 m/s. Applied every step the limit acts as a drag: a heavy
+  drop settles at the speed v* = v_max tanh((v* + a~ dt) / v_max), about 0.34 m/s
+  (343 cells/s) at the defaults, a plausible speed for a rivulet on glass.
 
 The direction is chosen in the next stage; this one stores v~ (speed-limited) in
 ``particles.vel``.

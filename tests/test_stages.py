@@ -1,0 +1,311 @@
+"""Stages 1-5, 7 and 9 alone, against hand-worked cases or NumPy references."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import dropsim
+from dropsim.stages import (apply_external_force, assign_drop_shapes, choose_direction,
+                            leave_residual_droplets, rain, remove_departed,
+                            smooth_and_erode)
+from dropsim.stages.direction import REGION_DX
+from dropsim.stages.heightmap import drop_radius
+from dropsim.stages.residual import residual_probability
+from dropsim.stages.shapes import STEPS
+from dropsim.stages.smoothing import residual_mask
+
+import reference
+from conftest import dry_state
+
+CONFIG = dropsim.SimConfig(height=48, width=40, capacity=64)
+jit = lambda f: jax.jit(f, static_argnums=0)
+force, direction, residual, shapes = map(jit, (apply_external_force, choose_direction,
+                                               leave_residual_droplets, assign_drop_shapes))
+smoothing, leave, rain_j = map(jit, (smooth_and_erode, remove_departed, rain))
+
+
+def with_drops(pos, mass, vel=None, config=CONFIG, params=None, seed=0):
+  params = params or dropsim.Params()
+  return dropsim.add_drops(config, dry_state(config, params, seed), pos, mass, vel)
+
+
+# --- §4 rain -------------------------------------------------------------------
+
+def test_rain_rate_mass_distribution_and_ledger():
+  params = dropsim.Params(spawn_rate=800.0)  # 4 per step on average
+  config = dropsim.SimConfig(height=64, width=64, capacity=4096, max_new_drops=16)
+  state = dry_state(config, params)
+  run = jax.jit(lambda s: jax.lax.fori_loop(0, 200, lambda i, s: rain(config, params, s).replace(step=s.step + 1), s))
+  state = run(state)
+  p = state.particles
+  n = int(jnp.sum(p.alive))
+  assert abs(n - 800) < 4 * math.sqrt(800)  # Binomial(16 * 200, 1/4): mean 800
+  m = np.asarray(p.mass)[np.asarray(p.alive)]
+  assert m.min() >= 1e-6 and m.max() <= 2.4e-4
+  # §4: about 80% of new drops are lighter than m_static.
+  assert 0.75 < np.mean(m < float(params.m_static)) < 0.85
+  pos = np.asarray(p.pos)[np.asarray(p.alive)]
+  assert pos.min() >= -0.5 and pos[:, 0].max() < 63.5 and pos[:, 1].max() < 63.5
+  assert float(state.ledger.added) == pytest.approx(m.sum(), rel=1e-5)
+
+
+def test_rain_refused_when_full():
+  params = dropsim.Params(spawn_rate=1e5)
+  config = dropsim.SimConfig(height=32, width=32, capacity=4, max_new_drops=8)
+  state = rain_j(config, params, dry_state(config, params))
+  assert int(jnp.sum(state.particles.alive)) == 4
+  stored = float(dropsim.total_mass(state))
+  assert float(state.ledger.refused) > 0
+  assert float(state.ledger.added) == pytest.approx(stored + float(state.ledger.refused), rel=1e-6)
+
+
+# --- §4.1 external force ---------------------------------------------------------
+
+def test_light_drop_rests_heavy_drop_accelerates(params):
+  ms = float(params.m_static)
+  state = with_drops([[10.0, 10.0], [20.0, 10.0]], [0.9 * ms, 2.0 * ms])
+  v = np.asarray(force(CONFIG, params, state).particles.vel)
+  assert np.all(v[0] == 0.0)
+  # a = g (1 - m_static / m) = g / 2, in cells/s^2; v = a dt, then the soft limit.
+  a = float(params.gravity) / CONFIG.cell_size * 0.5
+  vmax = CONFIG.max_step / float(params.dt)
+  assert v[1, 0] == 0.0
+  assert v[1, 1] == pytest.approx(vmax * math.tanh(a * float(params.dt) / vmax), rel=1e-5)
+
+
+def test_friction_brakes_light_moving_drop_to_rest(params):
+  ms = float(params.m_static)
+  state = with_drops([[10.0, 10.0]], [0.5 * ms], vel=[[0.0, 30.0]])
+  for _ in range(10):
+    state = force(CONFIG, params, state)
+  assert np.all(np.asarray(state.particles.vel)[0] == 0.0)  # stopped, not pushed uphill
+
+
+def test_speed_is_softly_limited(params):
+  state = with_drops([[10.0, 10.0]], [1e-3], vel=[[0.0, 1e5]])
+  v = np.asarray(force(CONFIG, params, state).particles.vel)[0]
+  # tanh saturates: never more than max_step cells per step (the trail window).
+  assert 0 < v[1] * float(params.dt) <= CONFIG.max_step * (1 + 1e-6)
+  slow = with_drops([[10.0, 10.0]], [1e-3], vel=[[0.0, 10.0]])
+  v_slow = float(force(CONFIG, params, slow).particles.vel[0, 1])
+  free = 10.0 + float(params.gravity) / CONFIG.cell_size * (1 - float(params.m_static) / 1e-3) * float(params.dt)
+  vmax = CONFIG.max_step / float(params.dt)
+  assert v_slow == pytest.approx(vmax * math.tanh(free / vmax), rel=1e-5)
+  assert v_slow == pytest.approx(free, rel=0.01)  # at 10% of v_max the limit barely acts
+
+
+# --- §4.1 direction of movement ----------------------------------------------------
+
+def moving_drop(params, x=20.0, y=10.0, mass=1e-4, speed=100.0, seed=0):
+  return with_drops([[x, y]], [mass], vel=[[0.0, speed]], params=params, seed=seed)
+
+
+def region_centre(params, state, k):
+  p = state.particles
+  r = float(drop_radius(CONFIG, params, p.mass, jnp.ones_like(p.n_hemispheres))[0])
+  cx, cy = np.round(np.asarray(p.pos)[0]).astype(int)
+  return cx + REGION_DX[k], cy + math.ceil(r) + 2
+
+
+@pytest.mark.parametrize("k", [0, 1, 2])
+def test_moves_towards_region_with_most_water(params, k):
+  state = moving_drop(params)
+  x, y = region_centre(params, state, k)
+  state = state.replace(height=state.height.at[y, x].set(0.5))
+  out = direction(CONFIG, params, state)
+  v = np.asarray(out.particles.vel)[0]
+  offset = np.array([REGION_DX[k], y - 10.0])
+  assert np.allclose(v / np.linalg.norm(v), offset / np.linalg.norm(offset), atol=1e-6)
+  assert np.linalg.norm(v) == pytest.approx(100.0, rel=1e-6)  # speed kept, s w
+  p0 = np.asarray(state.particles.pos)[0]
+  np.testing.assert_allclose(np.asarray(out.particles.pos)[0], p0 + v * float(params.dt), rtol=1e-6)
+  np.testing.assert_allclose(np.asarray(out.particles.prev_pos)[0], p0)
+
+
+@pytest.mark.parametrize("k", [0, 1, 2])
+def test_dry_glass_moves_towards_highest_affinity(params, k):
+  state = moving_drop(params)
+  x, y = region_centre(params, state, k)
+  affinity = jnp.zeros_like(state.affinity).at[y - 1:y + 2, x - 1:x + 2].set(1.0)
+  out = direction(CONFIG, params, state.replace(affinity=affinity))
+  v = np.asarray(out.particles.vel)[0]
+  assert np.sign(v[0]) == np.sign(REGION_DX[k]) and v[1] > 0
+
+
+def test_equal_affinity_gives_random_downward_direction(params):
+  seen = set()
+  for seed in range(12):
+    state = moving_drop(params, seed=seed)
+    state = state.replace(affinity=jnp.full_like(state.affinity, 0.5))
+    v = np.asarray(direction(CONFIG, params, state).particles.vel)[0]
+    assert v[1] > 0
+    seen.add(int(np.sign(v[0])))
+  assert seen == {-1, 0, 1}
+
+
+def test_resting_drop_does_not_move(params):
+  state = with_drops([[20.0, 10.0]], [1e-5])
+  out = direction(CONFIG, params, state)
+  assert np.all(np.asarray(out.particles.pos) == np.asarray(state.particles.pos))
+
+
+# --- §4.2 residual droplets -------------------------------------------------------
+
+def test_equation_1(params):
+  tau = jnp.array([0.0, 0.1, 0.4, 2.0])
+  pr = np.asarray(residual_probability(params, tau))
+  expected = np.minimum(1, 3 * 0.005 / 0.4 * np.minimum(1, np.asarray(tau) / 0.4))
+  np.testing.assert_allclose(pr, expected, rtol=1e-6)
+
+
+def test_algorithm_1_emission(params):
+  # beta large enough that pr = 1 at tau >= tau_max.
+  params = params.replace(beta=jnp.float32(1e4))
+  ms = float(params.m_static)
+  masses = [10 * ms, 2 * ms]
+  state = with_drops([[10.0, 20.0], [30.0, 20.0]], masses, vel=[[0.0, 50.0], [0.0, 50.0]],
+                     params=params)
+  p = state.particles
+  state = state.replace(particles=p.replace(
+      tau=p.tau.at[:2].set(0.5), prev_pos=p.prev_pos.at[:2].add(jnp.array([0.0, -0.25]))))
+  p = state.particles
+  out = residual(CONFIG, params, state)
+  q = out.particles
+  alive = np.asarray(q.alive)
+  assert alive.sum() == 4 and int(out.stats.residuals) == 2
+  kids = np.nonzero(alive & np.asarray(q.residual))[0]
+  for parent, kid in zip([0, 1], kids):
+    mk, mp = float(q.mass[kid]), float(q.mass[parent])
+    assert mk <= ms + 1e-12
+    assert mk + mp == pytest.approx(masses[parent], rel=1e-6)
+    alpha = mk / masses[parent]
+    assert 0.1 - 1e-6 <= alpha <= 0.3 + 1e-6 or mk == pytest.approx(ms)
+    assert np.all(np.asarray(q.vel[kid]) == 0) and float(q.tau[kid]) == 0.0
+    assert float(q.tau[parent]) == 0.0
+    np.testing.assert_allclose(np.asarray(q.pos[kid]), np.asarray(p.prev_pos[parent]))
+    assert int(q.parent[kid]) == int(q.id[parent])
+  # The heavy flow's droplet is capped at m_static.
+  assert float(q.mass[kids[0]]) == pytest.approx(ms, rel=1e-6)
+  assert float(out.ledger.added) == pytest.approx(float(dropsim.total_mass(out)), rel=1e-6)
+
+
+def test_no_free_slot_keeps_water_in_the_flow(params):
+  params = params.replace(beta=jnp.float32(1e4))
+  config = dropsim.SimConfig(height=48, width=40, capacity=1)
+  state = with_drops([[10.0, 20.0]], [1e-3], vel=[[0.0, 50.0]], config=config, params=params)
+  state = state.replace(particles=state.particles.replace(tau=jnp.array([0.5])))
+  out = residual(config, params, state)
+  assert float(out.particles.mass[0]) == pytest.approx(1e-3)
+  assert int(out.stats.residuals) == 0 and int(out.stats.residuals_blocked) == 1
+  assert float(out.particles.tau[0]) == pytest.approx(0.5 + float(params.dt))
+
+
+def test_residual_hazard_statistics(params):
+  """Intervals between droplets follow the discrete hazard of eq. (1)."""
+  config = dropsim.SimConfig(height=48, width=40, capacity=4096)
+  n = 1000
+  state = with_drops(np.tile([[10.0, 10.0]], (n, 1)), np.full(n, 1.0),
+                     vel=np.tile([[0.0, 1.0]], (n, 1)), config=config, params=params)
+  steps = 160  # 0.8 s = 2 tau_max
+
+  def body(s, _):
+    out = leave_residual_droplets(config, params, s)
+    # Keep the experiment to the n flows: kill the emitted droplets.
+    keep = out.particles.alive & ~out.particles.residual
+    emitted = out.particles.tau[:n] == 0.0
+    return out.replace(particles=out.particles.replace(alive=keep), step=s.step + 1), emitted
+
+  _, emitted = jax.jit(lambda s: jax.lax.scan(body, s, None, length=steps))(state)
+  emitted = np.asarray(emitted)  # (steps, n)
+  # Step index of each flow's first droplet (inf if none within the run).
+  first_all = np.where(emitted.any(axis=0), np.argmax(emitted, axis=0), np.inf)
+  first = first_all[np.isfinite(first_all)]
+  # Exact discrete law: at step k the flow has tau = k dt before the update.
+  dt, tmax, beta = 0.005, 0.4, 3.0
+  pr = np.minimum(1, beta * dt / tmax * np.minimum(1, np.arange(steps) * dt / tmax))
+  survive = np.concatenate([[1.0], np.cumprod(1 - pr)])
+  p_first = survive[:-1] * pr
+  k = int(tmax / dt)  # P(first droplet within one tau_max) ~ 1 - e^-1.5 ~ 0.78 (NOTES.md)
+  expected_within = p_first[:k].sum()
+  assert expected_within == pytest.approx(1 - math.exp(-1.5), abs=0.02)
+  observed = np.mean(first_all < k)
+  assert observed == pytest.approx(expected_within, abs=4 * math.sqrt(0.25 / n))
+  mean_expected = (np.arange(steps) * p_first).sum() / p_first.sum()
+  assert first.mean() == pytest.approx(mean_expected, rel=0.05)
+
+
+# --- §5.3 shapes of resting drops -----------------------------------------------
+
+def test_resting_drops_get_kept_hemisphere_shapes(params):
+  n = 40
+  rng = np.random.default_rng(0)
+  config = dropsim.SimConfig(height=64, width=64, capacity=64)
+  state = with_drops(rng.uniform(10, 50, (n, 2)), np.full(n, 1e-5), config=config,
+                     params=params)
+  out = shapes(config, params, state)
+  q = out.particles
+  counts = np.asarray(q.n_hemispheres)[:n]
+  assert set(counts) == {1, 2, 3, 4, 5}
+  off = np.asarray(q.offsets)[:n]
+  steps = {tuple(s) for s in STEPS}
+  for i in range(n):
+    assert np.all(off[i, 0] == 0)
+    for j in range(1, counts[i]):
+      assert tuple(off[i, j] - off[i, j - 1]) in steps  # sideways or upwards
+  assert np.all(off[..., 1] <= 0)  # the particle is the lowest point
+  again = shapes(config, params, out.replace(step=out.step + 1))
+  chex_equal = jax.tree.map(np.array_equal, again.particles, out.particles)
+  assert all(jax.tree.leaves(chex_equal))  # kept while resting
+  moving = out.replace(particles=q.replace(vel=q.vel.at[0].set(jnp.array([0.0, 5.0]))))
+  cleared = shapes(config, params, moving).particles
+  assert int(cleared.n_hemispheres[0]) == 0 and np.all(np.asarray(cleared.offsets[0]) == 0)
+
+
+# --- §5.2 smoothing and erosion -----------------------------------------------------
+
+@pytest.mark.parametrize("smooth_weight", [1.0, 0.3])
+def test_smoothing_and_erosion_match_numpy_reference(params, smooth_weight):
+  params = params.replace(smoothing=jnp.float32(smooth_weight))
+  rng = np.random.default_rng(1)
+  state = with_drops([[10.0, 10.0], [25.0, 30.0]], [1e-5, 2e-5], params=params)
+  p = state.particles
+  state = state.replace(particles=p.replace(residual=p.residual.at[1].set(True)))
+  h = rng.uniform(0, 2, (48, 40)) * (rng.uniform(size=(48, 40)) < 0.5)
+  ids = np.full((48, 40), -1)
+  ids[28:33, 23:28] = 1  # a residual droplet's footprint
+  ids[8:12, 8:12] = 0
+  state = state.replace(height=jnp.asarray(h, jnp.float32), ids=jnp.asarray(ids, jnp.int32))
+  out = np.asarray(smoothing(CONFIG, params, state).height)
+  exempt = np.asarray(residual_mask(state))
+  assert exempt.sum() == 25
+  ref = reference.smooth_and_erode(params, h, exempt)
+  np.testing.assert_allclose(out, ref, rtol=1e-5, atol=1e-6)
+
+
+def test_trail_thins_and_vanishes(params):
+  """A line of water, with nothing restamping it, shrinks and dries (§5.2, §5.5)."""
+  h = jnp.zeros((48, 40), jnp.float32).at[5:40, 18:23].set(2.0)
+  state = dry_state(CONFIG, params).replace(height=h)
+  widths, wet = [], []
+  for _ in range(400):
+    state = smoothing(CONFIG, params, state)
+    hh = np.asarray(state.height)
+    wet.append((hh > 0).sum())
+    widths.append(hh[22].max())
+  assert widths[50] < widths[0] and wet[-1] == 0
+
+
+# --- leaving the pane ---------------------------------------------------------------
+
+def test_departed_particles_are_booked_in_ledger(params):
+  state = with_drops([[10.0, 47.6], [20.0, 20.0], [-0.6, 10.0]], [1e-4, 2e-5, 3e-5])
+  state = state.replace(ids=state.ids.at[47, 10].set(0).at[20, 20].set(1))
+  out = leave(CONFIG, params, state)
+  assert list(np.asarray(out.particles.alive)[:3]) == [False, True, False]
+  assert float(out.ledger.left) == pytest.approx(1.3e-4, rel=1e-6)
+  assert int(out.ids[47, 10]) == -1 and int(out.ids[20, 20]) == 1
+  assert float(out.ledger.added) == pytest.approx(
+      float(dropsim.total_mass(out)) + float(out.ledger.left), rel=1e-6)
