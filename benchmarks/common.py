@@ -1,0 +1,349 @@
+"""Shared helpers of the benchmark scripts: machine info, timing, steady scenes.
+
+Timing rules (STYLE.md, Benchmarks):
+
+* compile time is measured apart from run time, as ``jax.jit(f).lower(...)``
+  (tracing + lowering) and ``.compile()`` (XLA), on the first use of ``f`` in the
+  process so that no cache hides it;
+* every timed call is followed by ``jax.block_until_ready``, after warm-up calls;
+* a number is the median of many repeats, reported with its spread (quartiles,
+  min and max), because the benchmark machines are shared.
+
+Steady scenes: ``steady_scene`` builds a pane with about ``num_drops`` live
+particles, drops that have already moved for a while (trails, residual droplets,
+merged drops) and topped back up to ``num_drops``. Every timed call starts from
+that same prepared state, so the live count during timing is the prepared count
+and drifts only as much as it does within one timed chunk; ``live_counts`` reports
+that drift (min / mean / max over a chunk).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import platform
+import statistics
+import sys
+import time
+from typing import Any, Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import dropsim
+from dropsim.stages import PIPELINE
+
+# The paper's split of the step (§7, Table 1), by ``dropsim.stages.PIPELINE`` names.
+PART_A = ("height_map", "smoothing_and_erosion")
+PART_B = ("external_force", "direction_of_movement", "residual_droplets",
+          "drop_shapes", "merging")
+OTHER = ("rain", "leave_pane")
+
+
+# Machine -------------------------------------------------------------------------
+
+def cpu_model() -> str:
+  try:
+    with open("/proc/cpuinfo") as f:
+      for line in f:
+        if line.startswith("model name"):
+          return line.split(":", 1)[1].strip()
+  except OSError:
+    pass
+  return platform.processor() or "unknown"
+
+
+def machine_info() -> dict[str, Any]:
+  """What the numbers were measured on: jax version, devices, CPU, cores, load."""
+  dev = jax.devices()[0]
+  try:
+    cores = len(os.sched_getaffinity(0))
+  except AttributeError:
+    cores = os.cpu_count()
+  import jaxlib
+  return dict(
+      jax=jax.__version__, jaxlib=getattr(jaxlib, "__version__", "?"),
+      python=platform.python_version(), backend=jax.default_backend(),
+      device_kind=dev.device_kind, device_count=jax.device_count(),
+      cpu_model=cpu_model(), cores=cores, platform=platform.platform(),
+      load_average=list(os.getloadavg()),
+      xla_flags=os.environ.get("XLA_FLAGS", ""),
+      time=time.strftime("%Y-%m-%d %H:%M:%S %Z"))
+
+
+def write_json(path: str | None, payload: dict[str, Any]) -> None:
+  if not path:
+    return
+  payload = dict(payload)
+  payload.setdefault("machine", machine_info())
+  payload["machine"]["load_average_end"] = list(os.getloadavg())
+  payload.setdefault("command", " ".join([os.path.basename(sys.executable)] + sys.argv))
+  os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+  with open(path, "w") as f:
+    json.dump(payload, f, indent=1, default=_jsonable)
+    f.write("\n")
+  print(f"wrote {path}")
+
+
+def _jsonable(x):
+  if isinstance(x, (np.integer, np.floating)):
+    return x.item()
+  if isinstance(x, np.ndarray):
+    return x.tolist()
+  raise TypeError(type(x))
+
+
+# Timing --------------------------------------------------------------------------
+
+def summarize(seconds: Sequence[float], scale: float = 1e3) -> dict[str, float]:
+  """Median and spread of repeated timings, in ms by default (``scale`` = 1e3)."""
+  x = np.sort(np.asarray(seconds, np.float64)) * scale
+  q25, med, q75 = np.percentile(x, [25, 50, 75])
+  return dict(median=float(med), q25=float(q25), q75=float(q75), min=float(x[0]),
+              max=float(x[-1]), n=int(x.size))
+
+
+def fmt(s: dict[str, float], digits: int = 3) -> str:
+  """'median [q25, q75]' of a summary."""
+  return f"{s['median']:.{digits}f} [{s['q25']:.{digits}f}, {s['q75']:.{digits}f}]"
+
+
+def compile_timed(fn: Callable, *args, static_argnums=()) -> tuple[Callable, dict[str, float]]:
+  """Jits ``fn``, lowers and compiles it for ``args``; returns (jitted, seconds).
+
+  ``seconds`` has ``lower_s`` (tracing and lowering to StableHLO), ``compile_s``
+  (XLA) and ``total_s``. Call it on the first use of ``fn`` for these ``args``'
+  shapes in the process: a later call may hit jax's caches. The returned function
+  is the ``jax.jit`` object itself (called with all arguments, static ones
+  included): its first call reuses the executable just compiled, and it dispatches
+  through jit's fast C++ path, unlike the ``Compiled`` object (~0.2 ms slower per
+  call on these CPUs).
+  """
+  jitted = jax.jit(fn, static_argnums=static_argnums)
+  t0 = time.perf_counter()
+  lowered = jitted.lower(*args)
+  t1 = time.perf_counter()
+  lowered.compile()
+  t2 = time.perf_counter()
+  return jitted, dict(lower_s=t1 - t0, compile_s=t2 - t1, total_s=t2 - t0)
+
+
+def time_calls(fn: Callable, *args, repeats: int = 30, warmup: int = 3,
+               min_seconds: float = 0.0, max_repeats: int = 10_000) -> list[float]:
+  """Wall-clock seconds of ``repeats`` calls ``fn(*args)``, each block_until_ready.
+
+  Runs ``warmup`` untimed calls first. If ``min_seconds`` > 0, keeps repeating
+  (up to ``max_repeats``) until the timed calls add up to at least that long, so
+  that fast functions get many samples.
+  """
+  for _ in range(warmup):
+    jax.block_until_ready(fn(*args))
+  times: list[float] = []
+  total = 0.0
+  while len(times) < repeats or (total < min_seconds and len(times) < max_repeats):
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    dt = time.perf_counter() - t0
+    times.append(dt)
+    total += dt
+  return times
+
+
+def time_interleaved(fns: Sequence[Callable], *args, repeats: int = 30, warmup: int = 3,
+                     min_seconds: float = 0.0, max_repeats: int = 10_000) -> list[list[float]]:
+  """Like ``time_calls`` for several functions of the same arguments, called in
+  turn, so that the load of a shared machine falls on all of them alike (used to
+  compare a part with its call-overhead baseline)."""
+  for _ in range(warmup):
+    for fn in fns:
+      jax.block_until_ready(fn(*args))
+  times: list[list[float]] = [[] for _ in fns]
+  total = 0.0
+  while len(times[0]) < repeats or (total < min_seconds and len(times[0]) < max_repeats):
+    for fn, ts in zip(fns, times):
+      t0 = time.perf_counter()
+      jax.block_until_ready(fn(*args))
+      ts.append(time.perf_counter() - t0)
+      total += ts[-1]
+  return times
+
+
+# Scenes --------------------------------------------------------------------------
+
+def capacity_for(num_drops: int) -> int:
+  """Particle capacity for a scene of ``num_drops`` drops: the next power of two
+  >= 1.1 x drops (room for residual droplets and rain between top-ups)."""
+  return 1 << max(4, math.ceil(math.log2(1.1 * num_drops)))
+
+
+def bench_config(size: int, num_drops: int, capacity: int | None = None,
+                 **overrides) -> dropsim.SimConfig:
+  return dropsim.SimConfig(height=size, width=size,
+                           capacity=capacity or capacity_for(num_drops), **overrides)
+
+
+def rain_masses(params: dropsim.Params, rng: np.random.Generator, n: int) -> np.ndarray:
+  """n masses, kg, from the rain distribution of ``params`` (stages.rain): a
+  clipped normal, so about 20% are heavier than m_static and run."""
+  m = rng.normal(float(params.rain_mass_mean), float(params.rain_mass_std), n)
+  return np.clip(m, float(params.rain_mass_min), float(params.rain_mass_max)).astype(np.float32)
+
+
+def scattered_positions(config: dropsim.SimConfig, rng: np.random.Generator,
+                        n: int) -> np.ndarray:
+  """n (x, y) positions, cells, one per cell of a jittered coarse grid, so drops
+  do not overlap while the pane has room for them (spacing > 2 radii + 2)."""
+  aspect = config.width / config.height
+  nx = max(1, math.ceil(math.sqrt(n * aspect)))
+  ny = max(1, math.ceil(n / nx))
+  sx, sy = config.width / nx, config.height / ny
+  cells = rng.choice(nx * ny, size=n, replace=nx * ny < n)
+  cx, cy = cells % nx, cells // nx
+  jitter = rng.uniform(-0.2, 0.2, (n, 2))
+  x = (cx + 0.5 + jitter[:, 0]) * sx - 0.5
+  y = (cy + 0.5 + jitter[:, 1]) * sy - 0.5
+  return np.stack([x, y], axis=1).astype(np.float32)
+
+
+@dataclasses.dataclass
+class Scene:
+  config: dropsim.SimConfig
+  params: dropsim.Params
+  state: dropsim.State
+  num_drops: int
+
+  @property
+  def live(self) -> int:
+    return int(dropsim.live_count(self.state))
+
+
+def steady_scene(size: int, num_drops: int, *, seed: int = 0,
+                 capacity: int | None = None, settle_steps: int = 40,
+                 rounds: int = 3, params: dropsim.Params | None = None,
+                 config_overrides: dict | None = None) -> Scene:
+  """A pane with ``num_drops`` live particles that have already been simulated.
+
+  ``num_drops`` drops with rain masses are scattered over a dry pane; then
+  ``rounds`` times: ``settle_steps`` steps are run (drops run, merge, leave
+  residual droplets and trails, leave the pane), and the pane is topped back up to
+  ``num_drops`` live particles with fresh scattered drops (or, if there are more,
+  left as is). The result has a realistic height map (trails being smoothed and
+  eroded) and about ``num_drops`` live particles, some of them moving.
+
+  ``params.spawn_rate`` stays at its default so rain keeps running (its cost is
+  part of the step); within one timed chunk the count drifts by a few particles.
+  """
+  params = params or dropsim.Params()
+  config = bench_config(size, num_drops, capacity, **(config_overrides or {}))
+  rng = np.random.default_rng(seed)
+  state = dropsim.init(config, params, jax.random.key(seed))
+  run = jax.jit(dropsim.rollout, static_argnums=(0, 3))
+  add = jax.jit(dropsim.add_drops, static_argnums=0)
+  missing = num_drops
+  for r in range(rounds + 1):
+    if missing > 0:
+      state = add(config, state, scattered_positions(config, rng, missing),
+                  rain_masses(params, rng, missing))
+    if r == rounds:
+      break
+    state, _ = run(config, params, state, settle_steps)
+    missing = num_drops - int(dropsim.live_count(state))
+  return Scene(config=config, params=params, state=jax.block_until_ready(state),
+               num_drops=num_drops)
+
+
+def live_counts(scene: Scene, num_steps: int) -> dict[str, float]:
+  """Live particles after each of ``num_steps`` steps from the scene's state (an
+  untimed re-run of a timed chunk: the simulation is deterministic)."""
+  run = jax.jit(dropsim.rollout, static_argnums=(0, 3, 4))
+  _, live = run(scene.config, scene.params, scene.state, num_steps, dropsim.live_count)
+  live = np.concatenate([[scene.live], np.asarray(live)])
+  return dict(min=int(live.min()), mean=float(live.mean()), max=int(live.max()),
+              start=int(live[0]), end=int(live[-1]))
+
+
+# Steps and parts ---------------------------------------------------------------
+
+def stage_inputs(scene: Scene) -> dict[str, dropsim.State]:
+  """The state each stage of PIPELINE receives in one step from the scene's state,
+  by stage name, plus ``"end"``: the state after the last stage."""
+  def inputs(params, state):
+    states = {}
+    for name, stage in PIPELINE:
+      states[name] = state
+      state = stage(scene.config, params, state)
+    states["end"] = state
+    return states
+  return jax.block_until_ready(jax.jit(inputs)(scene.params, scene.state))
+
+
+def run_stages(config, params, inputs: dict[str, dropsim.State], names: Sequence[str]):
+  """Runs each named stage on its own realistic input: one call covers a part of the
+  step whose stages need not be contiguous (Part B straddles Part A)."""
+  stages = dict(PIPELINE)
+  out = []
+  for name in names:
+    with jax.named_scope(name):
+      out.append(stages[name](config, params, inputs[name]))
+  return out
+
+
+def _touch(x):
+  # A fresh copy of x that jax cannot forward: the output handling of a real stage.
+  if x.dtype == bool:
+    return jnp.logical_or(x, jnp.zeros((), bool))
+  return x + jnp.zeros((), x.dtype)
+
+
+def time_parts(scene: Scene, parts: dict[str, Sequence[str]], repeats: int = 50,
+               min_seconds: float = 1.0) -> dict[str, dict]:
+  """Times one jitted call per part: the part's stages, each on the state it gets
+  in a real step (``stage_inputs``). Not in a scan: a stage run repeatedly on the
+  same carried state could have loop-invariant work hoisted out.
+
+  Each call also pays the host's fixed cost of a jitted call with these inputs and
+  outputs (pytree flattening, one ``jax.Array`` per output leaf: ~0.1-0.2 ms for a
+  State out on these CPUs). It is measured with a call that only copies the same
+  states (``overhead_ms``), timed in turn with the part's calls; ``net_ms`` =
+  median - overhead median is the part's own compute.
+  """
+  inputs = stage_inputs(scene)
+  results = {}
+  for part, names in parts.items():
+    sub = {n: inputs[n] for n in names}
+    fn = lambda params, sub, names=tuple(names): run_stages(scene.config, params, sub, names)
+    jitted, ctime = compile_timed(fn, scene.params, sub)
+    copy = jax.jit(lambda params, sub, names=tuple(names):
+                   [jax.tree.map(_touch, sub[n]) for n in names])
+    times, base = time_interleaved([jitted, copy], scene.params, sub, repeats=repeats,
+                                   min_seconds=min_seconds)
+    ms, over = summarize(times), summarize(base)
+    results[part] = dict(stages=list(names), ms=ms, overhead_ms=over,
+                         net_ms=max(0.0, ms["median"] - over["median"]), compile=ctime)
+  return results
+
+
+def time_step(scene: Scene, *, chunk: int = 20, repeats: int = 15,
+              single_repeats: int = 50, min_seconds: float = 1.0) -> dict[str, Any]:
+  """Whole-step timings on the scene.
+
+  Returns ``compile`` (seconds: the jitted single step and the ``chunk``-step
+  rollout), ``scan_ms`` (per step, a ``chunk``-step ``lax.scan`` rollout's time / chunk,
+  one sample per rollout) and ``single_ms`` (one jitted ``step`` call, dispatch
+  included), plus the live count over a chunk.
+  """
+  config, params, state = scene.config, scene.params, scene.state
+  step_c, step_ct = compile_timed(dropsim.step, config, params, state, static_argnums=0)
+  roll = lambda params, state: dropsim.rollout(config, params, state, chunk)[0]
+  roll_c, roll_ct = compile_timed(roll, params, state)
+  scan = time_calls(roll_c, params, state, repeats=repeats, warmup=1,
+                    min_seconds=min_seconds)
+  single = time_calls(step_c, config, params, state, repeats=single_repeats,
+                      min_seconds=min_seconds)
+  return dict(
+      compile=dict(step=step_ct, rollout=roll_ct), chunk=chunk,
+      scan_ms=summarize([t / chunk for t in scan]), single_ms=summarize(single),
+      live=live_counts(scene, chunk))

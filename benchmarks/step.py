@@ -1,0 +1,80 @@
+"""Time one simulation step at a chosen grid size and drop count.
+
+    python benchmarks/step.py --size 500 --drops 500
+    python benchmarks/step.py --size 500 --drops 500 --stages      # + per stage
+    python benchmarks/step.py --size 64 --drops 20 --quick         # smoke test
+
+Prints the live particle count during timing, the compile time of the jitted step
+(and of a ``--chunk``-step rollout), the per-step time inside a ``lax.scan`` rollout
+(chunk time / chunk) and of single jitted ``step`` calls (one dispatch each), as
+median [q25, q75] ms. ``--stages`` adds each PIPELINE stage timed alone on the
+state it receives in a real step, and the paper's Part A / Part B split.
+``--json PATH`` writes everything, with the machine it ran on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+import common  # noqa: E402
+from dropsim.stages import PIPELINE  # noqa: E402
+
+
+def main(argv=None):
+  ap = argparse.ArgumentParser(description=__doc__,
+                               formatter_class=argparse.RawDescriptionHelpFormatter)
+  ap.add_argument("--size", type=int, default=500, help="grid side, cells")
+  ap.add_argument("--drops", type=int, default=500, help="live particles to hold")
+  ap.add_argument("--capacity", type=int, default=None,
+                  help="particle capacity (default: next power of two >= 1.1 x drops)")
+  ap.add_argument("--chunk", type=int, default=20, help="steps per timed scan rollout")
+  ap.add_argument("--repeats", type=int, default=15, help="timed rollouts (at least)")
+  ap.add_argument("--seconds", type=float, default=2.0,
+                  help="keep repeating each measurement until it adds up to this")
+  ap.add_argument("--seed", type=int, default=0)
+  ap.add_argument("--stages", action="store_true", help="also time each stage and part")
+  ap.add_argument("--quick", action="store_true", help="few repeats: a smoke test")
+  ap.add_argument("--json", default=None, help="write results to this file")
+  args = ap.parse_args(argv)
+  if args.quick:
+    args.repeats, args.seconds, args.chunk = 3, 0.0, min(args.chunk, 5)
+
+  scene = common.steady_scene(args.size, args.drops, seed=args.seed,
+                              capacity=args.capacity)
+  res = common.time_step(scene, chunk=args.chunk, repeats=args.repeats,
+                         single_repeats=3 * args.repeats, min_seconds=args.seconds)
+  cfg = scene.config
+  live = res["live"]
+  print(f"grid {cfg.height}x{cfg.width}, capacity {cfg.capacity}, drops {args.drops}: "
+        f"live during timing min {live['min']} mean {live['mean']:.1f} max {live['max']}")
+  c = res["compile"]
+  print(f"compile: step {c['step']['total_s']:.2f} s (lower {c['step']['lower_s']:.2f} + "
+        f"XLA {c['step']['compile_s']:.2f}); {args.chunk}-step rollout "
+        f"{c['rollout']['total_s']:.2f} s")
+  print(f"step in scan   : {common.fmt(res['scan_ms'])} ms  (median [q25, q75], "
+        f"n={res['scan_ms']['n']} rollouts of {args.chunk})")
+  print(f"step, one call : {common.fmt(res['single_ms'])} ms  (n={res['single_ms']['n']})")
+
+  if args.stages:
+    parts = {name: (name,) for name, _ in PIPELINE}
+    parts.update(part_A=common.PART_A, part_B=common.PART_B, other=common.OTHER)
+    reps = 5 if args.quick else 30
+    res["parts"] = common.time_parts(scene, parts, repeats=reps, min_seconds=args.seconds / 2)
+    total = sum(res["parts"][n]["ms"]["median"] for n, _ in PIPELINE)
+    net = sum(res["parts"][n]["net_ms"] for n, _ in PIPELINE)
+    print(f"  {'one jitted call of':24s} {'median [q25, q75] ms':>26s}  call overhead  net ms")
+    for name, r in res["parts"].items():
+      print(f"  {name:24s} {common.fmt(r['ms']):>26s}  "
+            f"{r['overhead_ms']['median']:13.3f}  {r['net_ms']:.3f}")
+    print(f"  sum over the 9 stages: {total:.3f} ms raw, {net:.3f} ms net of call overhead")
+
+  common.write_json(args.json, dict(benchmark="step", size=args.size, drops=args.drops,
+                                    capacity=cfg.capacity, **res))
+
+
+if __name__ == "__main__":
+  main()
