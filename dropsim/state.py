@@ -55,6 +55,7 @@ def init(config: SimConfig, params: Params, key: jax.Array) -> State:
       height=jnp.zeros((config.height, config.width), jnp.float32),
       ids=jnp.full((config.height, config.width), -1, jnp.int32),
       affinity=affinity,
+      residual_cells=jnp.zeros((config.height, config.width), bool),
       key=key,
       step=izero,
       next_id=izero,

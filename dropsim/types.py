@@ -88,6 +88,8 @@ class SimConfig:
     if self.capacity > 2**20:
       raise ValueError(f"SimConfig.capacity must be <= {2**20} (ID bits), got "
                        f"{self.capacity}")
+    if self.max_contacts < 2:
+      raise ValueError(f"SimConfig.max_contacts must be >= 2, got {self.max_contacts}")
     if not self.max_hemispheres <= 5:
       raise ValueError("SimConfig.max_hemispheres must be in [1, 5] (§5.3 has 5 "
                        f"directions), got {self.max_hemispheres}")
@@ -281,6 +283,9 @@ class State:
     ids: (height, width) int32, the ID map I (§5, §6): the slot of the particle
       whose footprint covers the cell, -1 where no drop is. Trails carry no ID.
     affinity: (height, width) float32 in [0, 1], affinity for water (§3).
+    residual_cells: (height, width) bool, cells whose highest stamp in this step's
+      height map came from a residual droplet: the cells erosion spares (§5.2).
+      Rebuilt by the height-map stage each step.
     key: (2,) uint32, the run's PRNG key data (threefry). Per-step keys are
       ``fold_in(key, step)``; stored raw so the state is a plain numeric pytree
       (chex assertions, checkpoints, sharding).
@@ -294,6 +299,7 @@ class State:
   height: Array
   ids: Array
   affinity: Array
+  residual_cells: Array
   key: Array
   step: Array
   next_id: Array

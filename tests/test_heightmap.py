@@ -26,6 +26,7 @@ def random_scene(config, params, seed, n=30):
   step = jnp.asarray(rng.uniform(-3, 3, (config.capacity, 2)), jnp.float32)
   p = p.replace(prev_pos=jnp.where(moving[:, None], p.pos - step, p.pos),
                 vel=jnp.where(moving[:, None], step / params.dt, 0.0))
+  p = p.replace(residual=jnp.asarray(rng.uniform(size=config.capacity) < 0.3) & p.alive)
   state = state.replace(particles=p)
   state = assign_drop_shapes(config, params, state)  # shapes for the resting ones
   prior = jnp.asarray(rng.uniform(0, 1.5, (config.height, config.width)) *
@@ -45,6 +46,8 @@ def test_height_and_id_map_match_numpy_reference(seed, params):
   rel = 2.0**-(23 - config.id_bits) * 2
   np.testing.assert_allclose(np.asarray(out.height), ref_h, rtol=rel, atol=2e-4)
   ids = np.asarray(out.ids)
+  residual = np.asarray(state.particles.residual)
+  np.testing.assert_array_equal(np.asarray(out.residual_cells), (ids >= 0) & residual[ids])
   covered = best > 1e-3
   assert np.all(ids[covered] >= 0) and np.all(ids[best == 0] == -1)
   # Where two stamps tie within the rounding, either owner is right.

@@ -15,7 +15,6 @@ from dropsim.stages.direction import REGION_DX
 from dropsim.stages.heightmap import drop_radius
 from dropsim.stages.residual import residual_probability
 from dropsim.stages.shapes import STEPS
-from dropsim.stages.smoothing import residual_mask
 
 import reference
 from conftest import dry_state
@@ -277,10 +276,11 @@ def test_smoothing_and_erosion_match_numpy_reference(params, smooth_weight):
   ids = np.full((48, 40), -1)
   ids[28:33, 23:28] = 1  # a residual droplet's footprint
   ids[8:12, 8:12] = 0
-  state = state.replace(height=jnp.asarray(h, jnp.float32), ids=jnp.asarray(ids, jnp.int32))
+  exempt = ids == 1
+  state = state.replace(height=jnp.asarray(h, jnp.float32), ids=jnp.asarray(ids, jnp.int32),
+                        residual_cells=jnp.asarray(exempt))
   out = np.asarray(smoothing(CONFIG, params, state).height)
-  exempt = np.asarray(residual_mask(state))
-  assert exempt.sum() == 25
+  assert (exempt & (h > 0)).sum() > 5
   ref = reference.smooth_and_erode(params, h, exempt)
   np.testing.assert_allclose(out, ref, rtol=1e-5, atol=1e-6)
 

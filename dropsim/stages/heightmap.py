@@ -167,16 +167,22 @@ def _decode_heights_jvp(mask, primals, tangents):
   return out, dh
 
 
-def stamp(config: SimConfig, h_win: jax.Array, origin: jax.Array):
+def stamp(config: SimConfig, h_win: jax.Array, origin: jax.Array,
+          residual: jax.Array | None = None):
   """Scatters the windows into padded grids with the max rule.
 
   Args:
     h_win: (n, window, window) stamp heights, cells, [particle, y, x].
     origin: (n, 2) int32 window corners (x, y).
+    residual: (n,) bool or None, which particles are residual droplets.
 
   Returns:
     heights: (height, width) float32, the highest stamp of each cell (0 if none);
-    ids: (height, width) int32, the slot of that stamp, -1 if none.
+    ids: (height, width) int32, the slot of that stamp, -1 if none;
+    residual_cells: (height, width) bool, the highest stamp is a residual
+      droplet's (all False if ``residual`` is None). A second scatter of the same
+      keys, masked to residual droplets, wins exactly where the first one's
+      winner is a residual droplet: no per-cell table look-up.
   """
   n, s, _ = h_win.shape
   pad = config.pad
@@ -191,13 +197,21 @@ def stamp(config: SimConfig, h_win: jax.Array, origin: jax.Array):
                            row_start, keys)
   heights = _decode_heights(mask, h_win.reshape(n * s, s), key_grid, row_start, keys)
   crop = lambda g: g.reshape(hp, wp)[pad:pad + config.height, pad:pad + config.width]
+  if residual is None:
+    residual_cells = jnp.zeros((config.height, config.width), bool)
+  else:
+    res_keys = jnp.where(jnp.repeat(residual, s)[:, None], keys, -1)
+    res_grid = _scatter_rows(jax.lax.scatter_max, jnp.full((hp * wp,), -1, jnp.int32),
+                             row_start, res_keys)
+    residual_cells = crop((res_grid == key_grid) & (key_grid >= 0))
   key_grid = crop(key_grid)
   ids = jnp.where(key_grid >= 0, key_grid & mask, -1)
-  return crop(heights), ids
+  return crop(heights), ids, residual_cells
 
 
 def compute_height_map(config: SimConfig, params: Params, state: State) -> State:
-  """Stamps every live particle into H (max rule) and rebuilds the ID map.
+  """Stamps every live particle into H (max rule), rebuilds the ID map and the
+  residual-droplet cells.
 
   Differentiable in masses, positions (through the distances) and the previous H;
   the winner of each cell and the window placement are stop-gradient.
@@ -205,5 +219,7 @@ def compute_height_map(config: SimConfig, params: Params, state: State) -> State
   start, end, radii = stamp_primitives(config, params, state.particles)
   origin = window_origin(config, start, end, radii)
   h_win = window_heights(config, start, end, radii, origin)
-  heights, ids = stamp(config, h_win, origin)
-  return state.replace(height=jnp.maximum(state.height, heights), ids=ids)
+  p = state.particles
+  heights, ids, residual_cells = stamp(config, h_win, origin, p.residual & p.alive)
+  return state.replace(height=jnp.maximum(state.height, heights), ids=ids,
+                       residual_cells=residual_cells)

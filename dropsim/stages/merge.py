@@ -11,7 +11,8 @@ How it is computed, without a Python loop or a grid-wide edge list:
 
 * contacts: each particle reads the ID map in its own stamping window plus a
   one-cell rim, dilates the cells it owns by one cell (8-adjacency), and keeps the
-  up to ``max_contacts`` smallest other IDs found there. Overlap is contained in
+  smallest and the largest other IDs found there, and the next smallest up to
+  ``max_contacts`` in all. Overlap is contained in
   this test wherever the smaller drop owns a cell; a drop covered completely by a
   larger one owns no cell, so each particle also reports the owner of the cell
   under its centre.
@@ -60,12 +61,16 @@ def find_contacts(config: SimConfig, params: Params, state: State):
   rows = own[:-2] | own[1:-1] | own[2:]
   near = rows[:, :-2] | rows[:, 1:-1] | rows[:, 2:]  # 3x3 dilation
   cand = jnp.where(near & (owner >= 0) & (owner != slot), owner, n).reshape(-1, n)
-  found = []
-  last = jnp.full((n,), -1, jnp.int32)
-  for _ in range(config.max_contacts):
+  # The smallest and the largest contact first (one reduction each), then the
+  # next smallest ones; what is left over is counted as overflow.
+  lo = jnp.min(cand, axis=0)
+  hi = jnp.max(jnp.where(cand < n, cand, -1), axis=0)
+  found = [lo, jnp.where(hi > lo, hi, n)]
+  last = lo
+  for _ in range(config.max_contacts - 2):
     last = jnp.min(jnp.where(cand > last, cand, n), axis=0)
-    found.append(last)
-  overflow = jnp.any((cand > last) & (cand < n), axis=0)
+    found.append(jnp.where(last < hi, last, n))
+  overflow = jnp.any((cand > last) & (cand < hi), axis=0)
   cell = jnp.round(p.pos).astype(jnp.int32)
   in_pane = (cell[:, 0] >= 0) & (cell[:, 0] < w) & (cell[:, 1] >= 0) & (cell[:, 1] < h)
   under = state.ids.reshape(-1).at[jnp.where(in_pane, cell[:, 1] * w + cell[:, 0], h * w)

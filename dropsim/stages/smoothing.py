@@ -9,7 +9,7 @@ Erosion: a boundary cell is a wet cell with a dry 4-neighbour (NOTES.md: the pri
 boundary losing height at a rate: each step a boundary cell keeps a fraction
 exp(-erosion_rate * dt) of its height, so trails thin from their edges at a speed set
 in physical time (1/s) rather than per step (docs/paper.md). Boundary cells inside a
-residual droplet's footprint are left unchanged (§5.2). Cells under resting drops are
+residual droplet's footprint (``state.residual_cells``) are left unchanged (§5.2). Cells under resting drops are
 restamped each step (§5.5), so they keep their height.
 
 Drainage (an extension, docs/paper.md): after erosion every cell keeps
@@ -55,13 +55,6 @@ def erode(params: Params, height: jax.Array, exempt: jax.Array) -> jax.Array:
   return jnp.where(eroding, height * keep, height)
 
 
-def residual_mask(state: State) -> jax.Array:
-  """(H, W) bool: cells whose ID-map owner is a residual droplet."""
-  p = state.particles
-  table = jnp.concatenate([jnp.zeros((1,), bool), p.residual & p.alive])
-  return table[state.ids + 1]
-
-
 def smooth_and_erode(config: SimConfig, params: Params, state: State) -> State:
   """Applies smoothing then erosion to the whole height map.
 
@@ -70,6 +63,6 @@ def smooth_and_erode(config: SimConfig, params: Params, state: State) -> State:
   """
   del config
   height = smooth(params, state.height)
-  height = erode(params, height, residual_mask(state))
+  height = erode(params, height, state.residual_cells)
   height = height * jnp.exp(-params.drain_rate * params.dt)
   return state.replace(height=height)
