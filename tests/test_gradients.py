@@ -1,0 +1,237 @@
+"""Gradients (docs/gradients.md): the smooth pieces against central differences,
+finite and non-zero gradients through whole rollouts, and the relaxed direction mode.
+
+Float32 central differences need care: steps are relative (log-masses, log-heights,
+log-gravity), inputs are chosen away from the model's kinks (a drop's rim, a tie
+between two stamps, the ends of a trail capsule), and tolerances are 1e-2.
+"""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.test_util import check_grads
+
+import dropsim
+from dropsim.stages import choose_direction, compute_height_map, smooth_and_erode
+
+from conftest import dry_state
+
+M_STATIC = float(dropsim.Params().m_static)
+FD = dict(order=1, modes=["fwd", "rev"], eps=1e-3, atol=1e-2, rtol=1e-2)
+
+
+# --- §5.1, §5.4: stamping --------------------------------------------------------
+
+STAMP_CONFIG = dropsim.SimConfig(height=24, width=24, capacity=4)  # 2 id bits: fine stamps
+# Two overlapping resting drops and a moving one whose trail capsule overlaps them.
+# Found by a search so that every cell centre is >= 0.24 cells^2 from a rim (r^2 - d^2),
+# >= 0.08 cells from a tie between two stamps and off the capsule's end caps: finite
+# differences that straddle a kink would be wrong, not the gradient.
+STAMP_POS = jnp.array([[7.67, 8.89], [10.76, 10.4], [15.44, 15.37]])
+STAMP_PREV = jnp.array([14.75, 13.19])
+STAMP_MASS = jnp.array([6e-5, 1.1e-4, 3e-5])
+
+
+@jax.jit
+def stamped_heights(log_mass, pos, prev):
+  params = dropsim.Params(spawn_rate=0.0)
+  state = dropsim.add_drops(STAMP_CONFIG, dry_state(STAMP_CONFIG, params), pos,
+                            STAMP_MASS * jnp.exp(log_mass))
+  p = state.particles
+  p = p.replace(prev_pos=p.prev_pos.at[2].set(prev), vel=p.vel.at[2].set(pos[2] - prev))
+  return compute_height_map(STAMP_CONFIG, params, state.replace(particles=p)).height
+
+
+def test_stamping_gradients_match_central_differences():
+  args = (jnp.zeros(3), STAMP_POS, STAMP_PREV)
+  check_grads(stamped_heights, args, **FD)
+  # The max rule: a cell's height follows its winning stamp only.
+  h = stamped_heights(*args)
+  x, y = 9, 10  # inside both discs, drop 1 is higher there
+  assert 0 < h[y, x]
+  dh = jax.grad(lambda lm: stamped_heights(lm, STAMP_POS, STAMP_PREV)[y, x])(args[0])
+  assert dh[0] == 0 and dh[1] > 0 and dh[2] == 0
+  # Dead slots and cells no drop covers are flat, and finite.
+  g = jax.grad(lambda lm, pos: jnp.sum(stamped_heights(lm, pos, STAMP_PREV) ** 2),
+               argnums=(0, 1))(*args[:2])
+  assert all(bool(jnp.all(jnp.isfinite(leaf))) for leaf in g)
+  assert bool(jnp.all(g[0] > 0))
+
+
+# --- §5.2: smoothing, erosion, drainage ---------------------------------------
+
+def test_smoothing_and_erosion_gradients_match_central_differences():
+  config = dropsim.SimConfig(height=12, width=10, capacity=4)
+  rng = np.random.default_rng(0)
+  h0 = rng.uniform(0.2, 2.0, (12, 10)).astype(np.float32)
+  h0[4:9, 3:8] = 0.0  # a dry patch, so that some cells are boundary cells
+  h0 = jnp.asarray(h0)
+  state = dry_state(config)
+
+  @jax.jit
+  def smoothed(log_h, smoothing, log_erosion, log_drain):
+    # Multiplicative perturbations keep dry cells dry: which cells are wet is a mask.
+    params = dropsim.Params(smoothing=smoothing, erosion_rate=20.0 * jnp.exp(log_erosion),
+                            drain_rate=3.0 * jnp.exp(log_drain))
+    return smooth_and_erode(config, params, state.replace(height=h0 * jnp.exp(log_h))).height
+
+  zero = jnp.zeros((), jnp.float32)
+  args = (jnp.zeros_like(h0), jnp.asarray(0.8, jnp.float32), zero, zero)
+  check_grads(smoothed, args, **FD)
+  grads = jax.grad(lambda *a: jnp.sum(smoothed(*a)), argnums=(1, 2, 3))(*args)
+  assert all(float(g) != 0 for g in grads)
+
+
+# --- whole rollouts ----------------------------------------------------------
+
+ROLL_CONFIG = dropsim.SimConfig(height=48, width=32, capacity=12)
+ROLL_STEPS = 50
+
+
+def observables(params, state, affinity, log_mass, pos, mass):
+  """(3,) after a 50-step rollout from ``state`` with drops added at ``pos``:
+  sum over steps of drop 0's y, of drop 1's y, and the final sum of H."""
+  state = dropsim.add_drops(ROLL_CONFIG, state.replace(affinity=affinity), pos,
+                            mass * jnp.exp(log_mass))
+  final, ys = dropsim.rollout(ROLL_CONFIG, params, state, ROLL_STEPS,
+                              lambda s: s.particles.pos[:2, 1])
+  return jnp.stack([jnp.sum(ys[:, 0]), jnp.sum(ys[:, 1]), jnp.sum(final.height)]), final
+
+
+observe_jit = jax.jit(observables)
+jacobian_jit = jax.jit(jax.jacrev(observables, argnums=(0, 2, 3, 4), has_aux=True))
+
+
+def channel_scene():
+  """A heavy drop in a channel of high affinity (it runs straight down, so its path is
+  a smooth function of gravity and mass) and a light resting drop behind it. Seed 3
+  makes the running drop leave one residual droplet (a mass split) on the way."""
+  params = dropsim.Params(spawn_rate=0.0)
+  state = dry_state(ROLL_CONFIG, params, seed=3)
+  affinity = jnp.zeros((48, 32), jnp.float32).at[:, 16].set(1.0)
+  pos = jnp.array([[16.0, 3.0], [1.0, 1.0], [0.0, 0.0], [0.0, 0.0]])
+  mass = jnp.array([1.2 * M_STATIC, 0.6 * M_STATIC, 0.0, 0.0])  # 0: not added
+  return params, state, affinity, pos, mass
+
+
+def test_rollout_gradients_match_central_differences():
+  params, state, affinity, pos, mass = channel_scene()
+  log_mass = jnp.zeros(4)
+  (j_params, _, j_mass, _), final = jacobian_jit(params, state, affinity, log_mass, pos, mass)
+  assert bool(final.particles.alive[0]) and int(final.stats.residuals) > 0  # stayed, split
+  assert float(final.particles.pos[0, 1]) > 20  # it ran
+
+  def path(log_gravity, log_mass):
+    p = params.replace(gravity=params.gravity * jnp.exp(log_gravity))
+    return observe_jit(p, state, affinity, log_mass, pos, mass)[0]
+
+  eps = 1e-3
+  fd_gravity = (path(eps, log_mass) - path(-eps, log_mass)) / (2 * eps)
+  d_mass = log_mass.at[0].set(eps)
+  fd_mass = (path(0.0, d_mass) - path(0.0, -d_mass)) / (2 * eps)
+  # d/d log g = g d/dg; the first observable is drop 0's path.
+  np.testing.assert_allclose(j_params.gravity[0] * params.gravity, fd_gravity[0], rtol=1e-2)
+  np.testing.assert_allclose(j_mass[0, 0], fd_mass[0], rtol=1e-2)
+  assert float(j_params.gravity[0]) > 0 and float(j_mass[0, 0]) > 0
+  assert float(j_params.m_static[0]) < 0  # more friction, slower
+  # The resting drop is flat in gravity and does not touch drop 0: exact zeros.
+  assert float(j_params.gravity[1]) == 0 and float(j_mass[0, 1]) == 0
+  assert float(j_mass[2, 1]) != 0  # but its stamp has a height
+
+
+def test_rollout_gradients_finite_and_nonzero_in_rain():
+  """Rain, merging, residual droplets, drops leaving the pane and dead slots."""
+  params = dropsim.Params(spawn_rate=200.0)
+  state = dry_state(ROLL_CONFIG, params, seed=3)
+  pos = jnp.array([[16.0, 3.0], [8.0, 10.0], [10.0, 14.0], [26.0, 40.0]])
+  mass = jnp.array([2.0, 1.5, 0.5, 3.0]) * M_STATIC
+  (j_params, j_aff, j_mass, j_pos), final = jacobian_jit(
+      params, state, state.affinity, jnp.zeros(4), pos, mass)
+  stats = final.stats
+  assert int(stats.merges) > 0 and int(stats.residuals) > 0 and float(final.ledger.left) > 0
+  assert not bool(jnp.all(final.particles.alive))  # dead slots
+  for leaf in jax.tree.leaves((j_params, j_aff, j_mass, j_pos)):
+    assert bool(jnp.all(jnp.isfinite(leaf)))
+  assert float(j_params.gravity[2]) != 0 and float(j_params.m_static[2]) != 0
+  assert bool(jnp.all(j_mass[2] != 0))  # every initial mass shapes the final H
+  # Hard mode: the direction choice is an argmax, so nothing reaches the affinity map.
+  assert float(jnp.max(jnp.abs(j_aff))) == 0
+
+
+# --- §4.1: the relaxed direction choice ----------------------------------------
+
+RELAXED = dropsim.SimConfig(height=48, width=36, capacity=8, relaxed_direction=True)
+HARD = dropsim.SimConfig(height=48, width=36, capacity=8)
+
+
+def moving_scene(config, seed=0):
+  """Three drops running down the pane, far enough apart never to merge."""
+  params = dropsim.Params(spawn_rate=0.0)
+  state = dry_state(config, params, seed)
+  pos = jnp.array([[6.0, 3.0], [18.0, 3.0], [30.0, 3.0]])
+  state = dropsim.add_drops(config, state, pos, jnp.array([1.5, 2.0, 2.5]) * M_STATIC,
+                            velocities=jnp.array([[0.0, 100.0], [20.0, 150.0], [0.0, 80.0]]))
+  # Water in the three regions ahead of drop 1 (rows 8-10, columns 14-22) and
+  # nowhere near the others: drop 1 follows the water, drops 0 and 2 the affinity.
+  water = jnp.zeros((48, 36), jnp.float32).at[8:11, 14:23].set(
+      jnp.linspace(0.3, 1.2, 27, dtype=jnp.float32).reshape(3, 9))
+  return params, state.replace(height=water)
+
+
+def test_relaxed_direction_gradients_reach_affinity_and_water():
+  params, state = moving_scene(RELAXED)
+  water = state.height
+
+  @jax.jit
+  def moved(log_water, affinity, log_temperature):
+    p = params.replace(direction_temperature=0.3 * jnp.exp(log_temperature))
+    s = state.replace(height=water * jnp.exp(log_water), affinity=jnp.asarray(affinity))
+    return choose_direction(RELAXED, p, s).particles.pos[:3]
+
+  args = (jnp.zeros_like(water), state.affinity, jnp.zeros((), jnp.float32))
+  check_grads(moved, args, **FD)
+  g_water, g_aff, g_temp = jax.jacrev(moved, argnums=(0, 1, 2))(*args)
+  assert float(jnp.abs(g_water[1]).sum()) > 0
+  assert float(jnp.abs(g_water[0]).sum() + jnp.abs(g_water[2]).sum()) == 0
+  assert float(jnp.abs(g_aff[0]).sum()) > 0 and float(jnp.abs(g_aff[1]).sum()) == 0
+  assert float(jnp.abs(g_temp).sum()) > 0
+  # The hard choice is an argmax: no gradient reaches the water or the affinity.
+  hard = jax.jacrev(lambda w, a: choose_direction(HARD, params, state.replace(
+      height=water * jnp.exp(w), affinity=a)).particles.pos[:3], argnums=(0, 1))(*args[:2])
+  assert all(float(jnp.abs(g).sum()) == 0 for g in hard)
+
+
+direction_jit = jax.jit(choose_direction, static_argnums=0)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def short_rollout(config, params, state):
+  return dropsim.rollout(config, params, state, 20, lambda s: s.particles.pos)[1]
+
+
+def test_relaxed_mode_tends_to_hard_mode_as_temperature_falls():
+  # One step: the chosen direction converges to the argmax's, monotonically.
+  params, hard_state = moving_scene(HARD)
+  _, relaxed_state = moving_scene(RELAXED)
+  hard = direction_jit(HARD, params, hard_state).particles.vel[:3]
+  errors = []
+  for temperature in (1.0, 0.3, 0.1, 0.03, 0.01, 0.001):
+    p = params.replace(direction_temperature=jnp.asarray(temperature, jnp.float32))
+    relaxed = direction_jit(RELAXED, p, relaxed_state).particles.vel[:3]
+    errors.append(float(jnp.max(jnp.abs(relaxed - hard) / jnp.abs(hard).max())))
+  assert errors[0] > 0.05, errors
+  assert all(b < a for a, b in zip(errors, errors[1:-1])), errors
+  assert errors[-1] < 1e-5, errors
+  # A 20-step rollout: a soft choice takes another path, a cold one the hard path.
+  # (The softmax stays soft where two regions' scores are within ~T of a tie, and
+  # small differences can change a cell later: 1e-4 is cold enough on this path.)
+  hard = short_rollout(HARD, params, hard_state)[:, :3]
+  gap = {}
+  for temperature in (1.0, 1e-4):
+    p = params.replace(direction_temperature=jnp.asarray(temperature, jnp.float32))
+    gap[temperature] = float(jnp.max(jnp.abs(short_rollout(RELAXED, p, relaxed_state)[:, :3]
+                                             - hard)))
+  assert gap[1.0] > 0.5 and gap[1e-4] < 1e-3, gap
