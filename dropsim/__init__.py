@@ -8,8 +8,14 @@ the pane in cells of ``SimConfig.cell_size`` metres (see ``dropsim.types``).
 from dropsim.state import add_drops, init, live_count, total_mass
 from dropsim.pipeline import rollout, step
 from dropsim.types import Ledger, Params, Particles, SimConfig, State, Stats
+from dropsim.ensemble import (batch_size, broadcast_params, ensemble_mesh, ensemble_rollout,
+                              init_ensemble, shard_ensemble, sharded_init, sharded_rollout,
+                              stack_params)
 
 __version__ = "0.1.0"
 
 __all__ = ["SimConfig", "Params", "State", "Particles", "Ledger", "Stats", "init",
-           "step", "rollout", "add_drops", "total_mass", "live_count"]
+           "step", "rollout", "add_drops", "total_mass", "live_count",
+           "init_ensemble", "ensemble_rollout", "shard_ensemble", "sharded_init",
+           "sharded_rollout", "ensemble_mesh", "stack_params", "broadcast_params",
+           "batch_size"]

@@ -1,0 +1,263 @@
+"""Ensembles of panes: ``vmap`` over states and parameters, ``jax.sharding`` over devices.
+
+An ensemble is an ordinary :class:`~dropsim.types.State` whose every array has an
+extra leading **batch axis** of size B (one pane per row: its own key, drops and
+grids), advanced by ``vmap``-ped :func:`dropsim.rollout`. The parameters may be
+shared by all members (plain :class:`~dropsim.types.Params`, scalar fields) or
+differ per member (every field of shape (B,), see :func:`stack_params`); a mix is
+allowed, field by field.
+
+Going past one device is JAX's own sharding, not a scheduler: the batch axis is laid
+out over a 1-D device mesh (``jax.make_mesh((n,), ("batch",))``) with
+``jax.sharding.NamedSharding``, and :func:`sharded_rollout` runs each device's
+B / n members where they live (``jax.shard_map`` under ``jax.jit``: no
+communication between devices). The same code runs
+
+* on one CPU or GPU (a mesh of one device),
+* on several GPUs of one host (``jax.devices()`` lists them),
+* on several hosts: call ``jax.distributed.initialize()`` in every process first;
+  ``jax.devices()`` then lists the devices of all hosts, :func:`sharded_init` builds
+  each member on the device that holds it, and the results are global
+  ``jax.Array``\\ s of which each process reads its own shards
+  (``x.addressable_shards``),
+* on CPU cores pretending to be devices (tests):
+  ``XLA_FLAGS=--xla_force_host_platform_device_count=4`` or
+  ``jax.config.update("jax_num_cpu_devices", 4)`` before jax is first used.
+
+B must be a multiple of the number of devices on the mesh axis; the functions here
+say so, with both numbers, when it is not.
+
+Example::
+
+    config = dropsim.SimConfig(height=256, width=256, capacity=512)
+    params = dropsim.stack_params([dropsim.Params(spawn_rate=r) for r in (50., 100., 200., 400.)])
+    keys = jax.random.split(jax.random.key(0), 4)
+    states = dropsim.sharded_init(config, params, keys)          # (4, ...) over all devices
+    states, live = dropsim.sharded_rollout(config, params, states, 1000, dropsim.live_count)
+    # live: (4, 1000) int32, sharded like states
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any, Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from dropsim.pipeline import rollout
+from dropsim.state import init
+from dropsim.types import Params, SimConfig, State
+
+Array = jax.Array
+BATCH = "batch"
+
+
+# Batches ---------------------------------------------------------------------------
+
+def batch_size(tree: Any) -> int:
+  """The size B of the leading axis shared by every array of ``tree``.
+
+  Raises ValueError if ``tree`` has no arrays, a scalar leaf, or leading axes of
+  different sizes.
+  """
+  leaves = jax.tree.leaves(tree)
+  if not leaves:
+    raise ValueError("batch_size: the tree has no arrays")
+  sizes = {jnp.shape(x)[0] if jnp.ndim(x) else None for x in leaves}
+  if None in sizes or len(sizes) != 1:
+    raise ValueError("batch_size: every array must share one leading batch axis, got "
+                     f"leading sizes {sorted(s for s in sizes if s is not None)}"
+                     + (" and scalars" if None in sizes else ""))
+  return sizes.pop()
+
+
+def stack_params(params: Sequence[Params]) -> Params:
+  """Stacks B :class:`Params` into one whose every field has shape (B,)."""
+  params = list(params)
+  if not params:
+    raise ValueError("stack_params: need at least one Params")
+  return jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x, jnp.float32) for x in xs]),
+                      *params)
+
+
+def broadcast_params(params: Params, batch: int) -> Params:
+  """Params with every field of shape (batch,): shared (scalar) fields are
+  repeated, per-member fields (leading axis ``batch``) are kept.
+
+  Raises ValueError naming the field whose leading axis is not ``batch``.
+  """
+  def one(path, x):
+    x = jnp.asarray(x)
+    if x.ndim == 0:
+      return jnp.broadcast_to(x, (batch,))
+    if x.shape[0] != batch:
+      name = jax.tree_util.keystr(path)
+      raise ValueError(f"Params{name} has leading axis {x.shape[0]}, but the ensemble "
+                       f"has {batch} members: give each field shape () (shared) or "
+                       f"({batch},) (one value per member)")
+    return x
+  return jax.tree_util.tree_map_with_path(one, params)
+
+
+def _keys_batch(keys) -> int:
+  keys = jnp.asarray(keys) if not isinstance(keys, jax.Array) else keys
+  typed = jnp.issubdtype(keys.dtype, jax.dtypes.prng_key)
+  if (typed and keys.ndim != 1) or (not typed and (keys.ndim != 2 or keys.shape[1] != 2)):
+    raise ValueError("keys must be B typed keys (jax.random.split(jax.random.key(s), B)) "
+                     f"or (B, 2) uint32 raw keys, got shape {keys.shape} {keys.dtype}")
+  return keys.shape[0]
+
+
+def init_ensemble(config: SimConfig, params: Params, keys: Array) -> State:
+  """B dry panes, one per key: ``vmap(dropsim.init)``.
+
+  Args:
+    config: static configuration, shared by every member (it fixes the shapes).
+    params: shared :class:`Params` or per-member ones (fields of shape (B,)).
+    keys: (B,) typed keys (``jax.random.split(jax.random.key(seed), B)``) or (B, 2)
+      uint32 raw keys; member b is ``dropsim.init(config, params_b, keys[b])``.
+
+  Returns:
+    A :class:`State` whose arrays have a leading axis B: ``height`` (B, height,
+    width), ``particles.pos`` (B, capacity, 2), ``step`` (B,), ...
+  """
+  batch = _keys_batch(keys)
+  params = broadcast_params(params, batch)
+  return jax.vmap(init, in_axes=(None, 0, 0))(config, params, keys)
+
+
+def ensemble_rollout(config: SimConfig, params: Params, states: State, num_steps: int,
+                     observe: Callable[[State], Any] | None = None) -> tuple[State, Any]:
+  """Runs every member ``num_steps`` steps: ``vmap(dropsim.rollout)``.
+
+  Member b equals ``dropsim.rollout(config, params_b, states_b, num_steps, observe)``.
+  Pure and jit-friendly: ``jax.jit(ensemble_rollout, static_argnums=(0, 3, 4))``.
+
+  Args:
+    config: static configuration.
+    params: shared :class:`Params` or per-member ones (fields of shape (B,)).
+    states: an ensemble State (leading axis B), e.g. from :func:`init_ensemble`.
+    num_steps: static int.
+    observe: ``observe(state)`` of one member after each step, or None.
+
+  Returns:
+    (final states, observations): the observations have shape (B, num_steps, ...)
+    per leaf, or None.
+  """
+  batch = batch_size(states)
+  params = broadcast_params(params, batch)
+  return jax.vmap(lambda p, s: rollout(config, p, s, num_steps, observe))(params, states)
+
+
+# Devices ---------------------------------------------------------------------------
+
+def ensemble_mesh(devices: Sequence[jax.Device] | None = None, axis: str = BATCH) -> Mesh:
+  """A 1-D mesh named ``axis`` over ``devices`` (default ``jax.devices()``: all
+  devices of all processes). Its axis type is Auto (classic sharding propagation)."""
+  devices = list(jax.devices() if devices is None else devices)
+  return jax.make_mesh((len(devices),), (axis,), axis_types=(jax.sharding.AxisType.Auto,),
+                       devices=devices)
+
+
+def _mesh_size(mesh: Mesh, axis: str) -> int:
+  if axis not in mesh.shape:
+    raise ValueError(f"the mesh has axes {tuple(mesh.axis_names)}, not {axis!r}")
+  return mesh.shape[axis]
+
+
+def _check_divisible(batch: int, mesh: Mesh, axis: str) -> None:
+  n = _mesh_size(mesh, axis)
+  if batch % n:
+    raise ValueError(f"an ensemble of {batch} panes cannot be split evenly over the {n} "
+                     f"devices of mesh axis {axis!r}: use a batch size that is a "
+                     f"multiple of {n}")
+
+
+def batch_sharding(mesh: Mesh | None = None, axis: str = BATCH) -> NamedSharding:
+  """``NamedSharding(mesh, PartitionSpec(axis))``: leading axis split over ``axis``,
+  other axes whole on each device."""
+  mesh = ensemble_mesh(axis=axis) if mesh is None else mesh
+  _mesh_size(mesh, axis)
+  return NamedSharding(mesh, PartitionSpec(axis))
+
+
+def shard_ensemble(tree: Any, mesh: Mesh | None = None, axis: str = BATCH) -> Any:
+  """Places ``tree`` on ``mesh`` with its leading (batch) axis split over ``axis``.
+
+  Arrays with a leading axis are split along it (each of the n devices holds B / n
+  members, whole); scalars are replicated. ``mesh`` defaults to
+  :func:`ensemble_mesh` over all devices.
+
+  Raises ValueError if a leading axis is not a multiple of the number of devices.
+  """
+  mesh = ensemble_mesh(axis=axis) if mesh is None else mesh
+  split, whole = batch_sharding(mesh, axis), NamedSharding(mesh, PartitionSpec())
+
+  def place(x):
+    if jnp.ndim(x) == 0:
+      return jax.device_put(x, whole)
+    _check_divisible(jnp.shape(x)[0], mesh, axis)
+    return jax.device_put(x, split)
+  return jax.tree.map(place, tree)
+
+
+@functools.lru_cache(maxsize=64)
+def _sharded_init_fn(config: SimConfig, mesh: Mesh, axis: str):
+  sharding = batch_sharding(mesh, axis)
+  return jax.jit(lambda params, keys: init_ensemble(config, params, keys),
+                 in_shardings=sharding, out_shardings=sharding)
+
+
+def sharded_init(config: SimConfig, params: Params, keys: Array, mesh: Mesh | None = None,
+                 axis: str = BATCH) -> State:
+  """:func:`init_ensemble` with the result laid out over ``mesh`` along the batch
+  axis; each device builds only its own members (nothing is built on one host and
+  then copied, which matters on several hosts)."""
+  mesh = ensemble_mesh(axis=axis) if mesh is None else mesh
+  batch = _keys_batch(keys)
+  _check_divisible(batch, mesh, axis)
+  params = shard_ensemble(broadcast_params(params, batch), mesh, axis)
+  keys = shard_ensemble(keys, mesh, axis)
+  return _sharded_init_fn(config, mesh, axis)(params, keys)
+
+
+@functools.lru_cache(maxsize=64)
+def _sharded_rollout_fn(config: SimConfig, num_steps: int, observe, mesh: Mesh, axis: str):
+  spec = PartitionSpec(axis)
+
+  def local(params, states):  # this device's B / n members
+    return jax.vmap(lambda p, s: rollout(config, p, s, num_steps, observe))(params, states)
+
+  sharding = NamedSharding(mesh, spec)
+  # Members are independent, so each device runs its own and nothing crosses devices.
+  mapped = jax.shard_map(local, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
+  return jax.jit(mapped, in_shardings=sharding, out_shardings=sharding)
+
+
+def sharded_rollout(config: SimConfig, params: Params, states: State, num_steps: int,
+                    observe: Callable[[State], Any] | None = None,
+                    mesh: Mesh | None = None, axis: str = BATCH) -> tuple[State, Any]:
+  """:func:`ensemble_rollout` over the devices of ``mesh``, split along the batch.
+
+  Each of the n devices of mesh axis ``axis`` runs B / n members
+  (``jax.shard_map`` of the vmapped rollout, jitted with ``NamedSharding`` in and
+  out shardings). Inputs not yet laid out that way are moved there first
+  (:func:`shard_ensemble`); outputs stay sharded: final states (B, ...) and
+  observations (B, num_steps, ...), each split along the batch over the devices.
+  Results equal :func:`ensemble_rollout`'s. The jitted function is cached per
+  (config, num_steps, observe, mesh, axis); pass the same ``observe`` object to
+  reuse it.
+
+  On several hosts, call ``jax.distributed.initialize()`` first in every process
+  and build ``states`` with :func:`sharded_init`.
+
+  Raises ValueError if B is not a multiple of the number of devices.
+  """
+  mesh = ensemble_mesh(axis=axis) if mesh is None else mesh
+  batch = batch_size(states)
+  _check_divisible(batch, mesh, axis)
+  params = shard_ensemble(broadcast_params(params, batch), mesh, axis)
+  states = shard_ensemble(states, mesh, axis)
+  return _sharded_rollout_fn(config, num_steps, observe, mesh, axis)(params, states)

@@ -1,0 +1,173 @@
+"""Ensembles: vmapped init and rollout equal single runs; sharded over 4 CPU devices
+they equal the unsharded ensemble and are laid out over all 4.
+
+The device count of XLA's CPU client is fixed when jax starts, so the 4-device check
+runs in a subprocess with ``jax_num_cpu_devices = 4``; it gets the unsharded
+results, computed here, through a file.
+"""
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import dropsim
+
+CONFIG = dropsim.SimConfig(height=40, width=32, capacity=32)
+B = 4
+STEPS = 12
+RTOL, ATOL = 1e-4, 1e-5  # float32 last-bit differences (batched vs single), grown
+# by the height quantisation of the stamping (heightmap) and a few steps of smoothing
+KEYS = jax.random.split(jax.random.key(7), B)
+RATES = (0.0, 200.0, 400.0, 800.0)  # rain per member: different Params
+
+
+def member_params(b):
+  return dropsim.Params(spawn_rate=RATES[b], mu=1.0 + 0.1 * b)
+
+
+PARAMS = dropsim.stack_params([member_params(b) for b in range(B)])
+
+
+def drops(b):
+  """A few drops per member, one heavy enough to run and merge."""
+  rng = np.random.default_rng(b)
+  pos = np.stack([rng.uniform(4, 28, 5), rng.uniform(3, 20, 5)], 1).astype(np.float32)
+  mass = np.array([3e-4, 3e-5, 2e-5, 4e-5, 1e-5], np.float32)
+  return pos, mass
+
+
+def initial_states():
+  states = dropsim.init_ensemble(CONFIG, PARAMS, KEYS)
+  pos, mass = map(np.stack, zip(*[drops(b) for b in range(B)]))
+  return jax.vmap(lambda s, p, m: dropsim.add_drops(CONFIG, s, p, m))(states, pos, mass)
+
+
+def member(tree, b):
+  return jax.tree.map(lambda x: x[b], tree)
+
+
+@pytest.fixture(scope="module")
+def unsharded():
+  s0 = initial_states()
+  run = jax.jit(dropsim.ensemble_rollout, static_argnums=(0, 3, 4))
+  final, live = run(CONFIG, PARAMS, s0, STEPS, dropsim.live_count)
+  return s0, final, live
+
+
+def test_init_ensemble_equals_single_inits():
+  states = dropsim.init_ensemble(CONFIG, PARAMS, KEYS)
+  assert states.height.shape == (B, CONFIG.height, CONFIG.width)
+  assert states.particles.pos.shape == (B, CONFIG.capacity, 2)
+  for b in range(B):
+    chex.assert_trees_all_equal(member(states, b),
+                                dropsim.init(CONFIG, member_params(b), KEYS[b]))
+  # Shared params give the same panes (init does not read them) and raw keys work.
+  raw = jax.random.key_data(KEYS)
+  chex.assert_trees_all_equal(dropsim.init_ensemble(CONFIG, dropsim.Params(), raw), states)
+  assert not np.array_equal(states.affinity[0], states.affinity[1])
+
+
+def test_ensemble_rollout_equals_single_rollouts(unsharded):
+  s0, final, live = unsharded
+  assert live.shape == (B, STEPS)
+  run = jax.jit(dropsim.rollout, static_argnums=(0, 3, 4))
+  for b in range(B):
+    ref, ref_live = run(CONFIG, member_params(b), member(s0, b), STEPS, dropsim.live_count)
+    # Batched and single programs may round differently in the last bit (XLA
+    # vectorises them differently); discrete fields (ids, alive, counts) match exactly.
+    chex.assert_trees_all_close(member(final, b), ref, rtol=RTOL, atol=ATOL)
+    chex.assert_trees_all_equal(live[b], ref_live)
+  # The members really differ (different keys, drops and rain).
+  assert len({int(n) for n in live[:, -1]}) > 1
+  assert int(final.stats.merges.sum()) + float(final.ledger.left.sum()) > 0
+
+
+def test_shared_and_mixed_params():
+  shared = dropsim.broadcast_params(dropsim.Params(), 3)
+  assert shared.gravity.shape == (3,)
+  mixed = dropsim.Params(gravity=jnp.array([9.0, 9.5, 10.0], jnp.float32))
+  out = dropsim.broadcast_params(mixed, 3)
+  np.testing.assert_array_equal(out.gravity, [9.0, 9.5, 10.0])
+  np.testing.assert_array_equal(out.rho, [1000.0] * 3)
+  with pytest.raises(ValueError, match=r"gravity.*leading axis 3.*5 members"):
+    dropsim.broadcast_params(mixed, 5)
+
+
+def test_clear_errors():
+  with pytest.raises(ValueError, match="keys must be"):
+    dropsim.init_ensemble(CONFIG, dropsim.Params(), jnp.zeros((4,), jnp.uint32))
+  with pytest.raises(ValueError, match="leading batch axis"):
+    dropsim.ensemble_rollout(CONFIG, dropsim.Params(),
+                             dropsim.init(CONFIG, dropsim.Params(), KEYS[0]), 1)
+  mesh = dropsim.ensemble_mesh()
+  with pytest.raises(ValueError, match="mesh has axes"):
+    dropsim.shard_ensemble(jnp.zeros((2, 3)), mesh, axis="members")
+
+
+SUBPROCESS = textwrap.dedent("""
+  import sys
+  import jax
+  jax.config.update("jax_num_cpu_devices", 4)   # before any other use of jax
+  jax.config.update("jax_numpy_dtype_promotion", "strict")
+  import chex, numpy as np, pytest
+  import dropsim
+  sys.path.insert(0, {tests!r})
+  import test_ensemble as T
+
+  assert jax.device_count() == 4, jax.devices()
+  expected = np.load({path!r})
+  s0 = T.initial_states()
+  final, live = dropsim.sharded_rollout(T.CONFIG, T.PARAMS, s0, T.STEPS, dropsim.live_count)
+
+  # Equal to the unsharded ensemble rollout: discrete leaves exactly, floats to
+  # the last bits (each device runs a batch of B / 4, vectorised differently).
+  leaves = jax.tree.leaves((final, live))
+  assert len(leaves) == len(expected.files)
+  for i, x in enumerate(leaves):
+    x, want = np.asarray(x), expected[f"a{{i}}"]
+    assert x.shape == want.shape and x.dtype == want.dtype, (i, x.shape, want.shape)
+    if np.issubdtype(x.dtype, np.floating):
+      np.testing.assert_allclose(x, want, rtol=T.RTOL, atol=T.ATOL, err_msg=f"leaf {{i}}")
+    else:
+      np.testing.assert_array_equal(x, want, err_msg=f"leaf {{i}}")
+
+  # Laid out over the 4 devices, B / 4 members each, for states and observations.
+  for x in leaves:
+    assert len(x.sharding.device_set) == 4, x.sharding
+    shards = x.addressable_shards
+    assert len({{s.device for s in shards}}) == 4
+    assert all(s.data.shape == (T.B // 4,) + x.shape[1:] for s in shards), x.shape
+  assert final.height.sharding.spec == jax.sharding.PartitionSpec("batch")
+
+  # sharded_init builds the same panes, already laid out.
+  s1 = dropsim.sharded_init(T.CONFIG, T.PARAMS, T.KEYS)
+  chex.assert_trees_all_equal(s1, dropsim.init_ensemble(T.CONFIG, T.PARAMS, T.KEYS))
+  assert len(s1.height.sharding.device_set) == 4
+
+  # A batch that does not split over the devices says so, with both numbers.
+  with pytest.raises(ValueError, match="6 panes.*4 devices"):
+    dropsim.sharded_init(T.CONFIG, dropsim.Params(), jax.random.split(jax.random.key(0), 6))
+  print("SHARDED-OK")
+""")
+
+
+def test_sharded_rollout_on_4_devices_equals_unsharded(unsharded, tmp_path):
+  _, final, live = unsharded
+  path = str(tmp_path / "unsharded.npz")
+  np.savez(path, **{f"a{i}": np.asarray(x)
+                    for i, x in enumerate(jax.tree.leaves((final, live)))})
+  script = SUBPROCESS.format(tests=os.path.dirname(os.path.abspath(__file__)), path=path)
+  env = dict(os.environ)
+  env.pop("XLA_FLAGS", None)
+  env["JAX_PLATFORMS"] = "cpu"
+  proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                        env=env, timeout=300)
+  assert proc.returncode == 0 and "SHARDED-OK" in proc.stdout, (
+      f"subprocess failed (rc {proc.returncode}):\n{proc.stdout}\n{proc.stderr[-4000:]}")
