@@ -210,56 +210,72 @@ def scattered_positions(config: dropsim.SimConfig, rng: np.random.Generator,
 
 @dataclasses.dataclass
 class Scene:
+  """A prepared pane and the jitted ``chunk``-step rollout used to settle and time it.
+
+  ``run(params, state) -> (state, live)`` runs ``chunk`` steps and observes the live
+  count after each (a sum over the capacity per step: negligible next to a step);
+  ``compile`` holds its compile time (``compile_timed``), measured on its first use.
+  """
   config: dropsim.SimConfig
   params: dropsim.Params
   state: dropsim.State
   num_drops: int
+  chunk: int
+  run: Callable
+  compile: dict[str, float]
 
   @property
   def live(self) -> int:
     return int(dropsim.live_count(self.state))
 
 
+def chunk_rollout(config: dropsim.SimConfig, chunk: int) -> Callable:
+  """``(params, state) -> (state after chunk steps, (chunk,) live counts)``."""
+  def run(params, state):
+    return dropsim.rollout(config, params, state, chunk, dropsim.live_count)
+  return run
+
+
 def steady_scene(size: int, num_drops: int, *, seed: int = 0,
-                 capacity: int | None = None, settle_steps: int = 40,
+                 capacity: int | None = None, chunk: int = 20, settle_chunks: int = 2,
                  rounds: int = 3, params: dropsim.Params | None = None,
                  config_overrides: dict | None = None) -> Scene:
   """A pane with ``num_drops`` live particles that have already been simulated.
 
   ``num_drops`` drops with rain masses are scattered over a dry pane; then
-  ``rounds`` times: ``settle_steps`` steps are run (drops run, merge, leave
-  residual droplets and trails, leave the pane), and the pane is topped back up to
-  ``num_drops`` live particles with fresh scattered drops (or, if there are more,
-  left as is). The result has a realistic height map (trails being smoothed and
-  eroded) and about ``num_drops`` live particles, some of them moving.
+  ``rounds`` times: ``settle_chunks * chunk`` steps are run (drops run, merge,
+  leave residual droplets and trails, leave the pane), and the pane is topped back
+  up to ``num_drops`` live particles with fresh scattered drops (or, if there are
+  more, left as is). The result has a realistic height map (trails being smoothed
+  and eroded) and about ``num_drops`` live particles, some of them moving.
 
-  ``params.spawn_rate`` stays at its default so rain keeps running (its cost is
-  part of the step); within one timed chunk the count drifts by a few particles.
+  ``params.spawn_rate`` stays at its default (100 drops/s) so rain keeps running
+  (its cost is part of the step); within one timed chunk the count drifts by a
+  few particles (``Scene.run`` reports it).
   """
   params = params or dropsim.Params()
   config = bench_config(size, num_drops, capacity, **(config_overrides or {}))
   rng = np.random.default_rng(seed)
   state = dropsim.init(config, params, jax.random.key(seed))
-  run = jax.jit(dropsim.rollout, static_argnums=(0, 3))
   add = jax.jit(dropsim.add_drops, static_argnums=0)
-  missing = num_drops
-  for r in range(rounds + 1):
+  state = add(config, state, scattered_positions(config, rng, num_drops),
+              rain_masses(params, rng, num_drops))
+  run, ctime = compile_timed(chunk_rollout(config, chunk), params, state)
+  for _ in range(rounds):
+    for _ in range(settle_chunks):
+      state, _ = run(params, state)
+    missing = num_drops - int(dropsim.live_count(state))
     if missing > 0:
       state = add(config, state, scattered_positions(config, rng, missing),
                   rain_masses(params, rng, missing))
-    if r == rounds:
-      break
-    state, _ = run(config, params, state, settle_steps)
-    missing = num_drops - int(dropsim.live_count(state))
   return Scene(config=config, params=params, state=jax.block_until_ready(state),
-               num_drops=num_drops)
+               num_drops=num_drops, chunk=chunk, run=run, compile=ctime)
 
 
-def live_counts(scene: Scene, num_steps: int) -> dict[str, float]:
-  """Live particles after each of ``num_steps`` steps from the scene's state (an
-  untimed re-run of a timed chunk: the simulation is deterministic)."""
-  run = jax.jit(dropsim.rollout, static_argnums=(0, 3, 4))
-  _, live = run(scene.config, scene.params, scene.state, num_steps, dropsim.live_count)
+def live_counts(scene: Scene) -> dict[str, float]:
+  """Live particles at the start and after each step of one timed chunk (an
+  untimed re-run: the simulation is deterministic)."""
+  _, live = scene.run(scene.params, scene.state)
   live = np.concatenate([[scene.live], np.asarray(live)])
   return dict(min=int(live.min()), mean=float(live.mean()), max=int(live.max()),
               start=int(live[0]), end=int(live[-1]))
@@ -326,24 +342,25 @@ def time_parts(scene: Scene, parts: dict[str, Sequence[str]], repeats: int = 50,
   return results
 
 
-def time_step(scene: Scene, *, chunk: int = 20, repeats: int = 15,
+def time_step(scene: Scene, *, repeats: int = 15, single: bool = True,
               single_repeats: int = 50, min_seconds: float = 1.0) -> dict[str, Any]:
   """Whole-step timings on the scene.
 
-  Returns ``compile`` (seconds: the jitted single step and the ``chunk``-step
-  rollout), ``scan_ms`` (per step, a ``chunk``-step ``lax.scan`` rollout's time / chunk,
-  one sample per rollout) and ``single_ms`` (one jitted ``step`` call, dispatch
-  included), plus the live count over a chunk.
+  Returns ``compile`` (seconds: the ``chunk``-step rollout, and the jitted single
+  step if ``single``), ``scan_ms`` (per step: a ``chunk``-step ``lax.scan``
+  rollout's time / chunk, one sample per rollout), ``single_ms`` (one jitted
+  ``step`` call, dispatch included) and ``live``, the live count over a chunk.
   """
   config, params, state = scene.config, scene.params, scene.state
-  step_c, step_ct = compile_timed(dropsim.step, config, params, state, static_argnums=0)
-  roll = lambda params, state: dropsim.rollout(config, params, state, chunk)[0]
-  roll_c, roll_ct = compile_timed(roll, params, state)
-  scan = time_calls(roll_c, params, state, repeats=repeats, warmup=1,
+  out = dict(compile=dict(rollout=scene.compile), chunk=scene.chunk)
+  if single:
+    step_j, step_ct = compile_timed(dropsim.step, config, params, state, static_argnums=0)
+    out["compile"]["step"] = step_ct
+  scan = time_calls(scene.run, params, state, repeats=repeats, warmup=1,
                     min_seconds=min_seconds)
-  single = time_calls(step_c, config, params, state, repeats=single_repeats,
-                      min_seconds=min_seconds)
-  return dict(
-      compile=dict(step=step_ct, rollout=roll_ct), chunk=chunk,
-      scan_ms=summarize([t / chunk for t in scan]), single_ms=summarize(single),
-      live=live_counts(scene, chunk))
+  out["scan_ms"] = summarize([t / scene.chunk for t in scan])
+  if single:
+    out["single_ms"] = summarize(time_calls(step_j, config, params, state,
+                                            repeats=single_repeats, min_seconds=min_seconds))
+  out["live"] = live_counts(scene)
+  return out

@@ -31,7 +31,8 @@ def main(argv=None):
   ap.add_argument("--drops", type=int, default=500, help="live particles to hold")
   ap.add_argument("--capacity", type=int, default=None,
                   help="particle capacity (default: next power of two >= 1.1 x drops)")
-  ap.add_argument("--chunk", type=int, default=20, help="steps per timed scan rollout")
+  ap.add_argument("--chunk", type=int, default=20,
+                  help="steps per timed scan rollout (which also observes the live count)")
   ap.add_argument("--repeats", type=int, default=15, help="timed rollouts (at least)")
   ap.add_argument("--seconds", type=float, default=2.0,
                   help="keep repeating each measurement until it adds up to this")
@@ -44,8 +45,8 @@ def main(argv=None):
     args.repeats, args.seconds, args.chunk = 3, 0.0, min(args.chunk, 5)
 
   scene = common.steady_scene(args.size, args.drops, seed=args.seed,
-                              capacity=args.capacity)
-  res = common.time_step(scene, chunk=args.chunk, repeats=args.repeats,
+                              capacity=args.capacity, chunk=args.chunk)
+  res = common.time_step(scene, repeats=args.repeats,
                          single_repeats=3 * args.repeats, min_seconds=args.seconds)
   cfg = scene.config
   live = res["live"]
