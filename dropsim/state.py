@@ -61,7 +61,7 @@ def init(config: SimConfig, params: Params, key: jax.Array) -> State:
       next_id=izero,
       ledger=Ledger(added=zero, left=zero, refused=zero),
       stats=Stats(merges=izero, residuals=izero, residuals_blocked=izero,
-                  contact_overflow=izero))
+                  contact_overflow=izero, window_overflow=izero))
 
 
 def spawn_particles(particles: Particles, next_id: jax.Array, want: jax.Array,

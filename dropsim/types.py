@@ -60,6 +60,12 @@ class SimConfig:
     max_contacts: distinct drops one particle can record touching in one step
       (§6). Edges are symmetrised, so a contact is lost only if both ends
       overflow; ``stats.contact_overflow`` counts the steps where one did.
+    small_window: side, in cells, of the stamping window of particles whose shape
+      fits it (even, >= 4; a window of side s covers (s - 2) / 2 cells around its
+      centre). Resting drops fit the default 10 at the default parameters.
+    big_windows: how many particles get a full ``window``-sized window per step
+      (those that need most room, e.g. moving drops); 0 means capacity // 4.
+      Set it to ``capacity`` to give every particle a big window.
     relaxed_direction: if True the direction choice (§4.1) is a softmax over the
       three regions with ``Params.direction_temperature`` instead of an argmax,
       so gradients reach the water and affinity ahead (see docs/gradients.md).
@@ -74,11 +80,13 @@ class SimConfig:
   max_hemispheres: int = 5
   max_new_drops: int = 8
   max_contacts: int = 4
+  small_window: int = 10
+  big_windows: int = 0
   relaxed_direction: bool = False
 
   def __post_init__(self):
     for name in ("height", "width", "capacity", "max_step", "max_hemispheres",
-                 "max_new_drops", "max_contacts"):
+                 "max_new_drops", "max_contacts", "small_window"):
       value = getattr(self, name)
       if not isinstance(value, int) or isinstance(value, bool) or value < 1:
         raise ValueError(f"SimConfig.{name} must be a positive int, got {value!r}")
@@ -97,6 +105,12 @@ class SimConfig:
       value = getattr(self, name)
       if not isinstance(value, (int, float)) or isinstance(value, bool) or not value > 0:
         raise ValueError(f"SimConfig.{name} must be a positive number, got {value!r}")
+    if self.small_window < 4 or self.small_window % 2:
+      raise ValueError(f"SimConfig.small_window must be an even int >= 4, got "
+                       f"{self.small_window!r}")
+    if not isinstance(self.big_windows, int) or self.big_windows < 0:
+      raise ValueError(f"SimConfig.big_windows must be an int >= 0, got "
+                       f"{self.big_windows!r}")
     if not isinstance(self.relaxed_direction, bool):
       raise ValueError("SimConfig.relaxed_direction must be a bool, got "
                        f"{self.relaxed_direction!r}")
@@ -117,6 +131,14 @@ class SimConfig:
     """Side, in cells, of the square stamping window of one particle."""
     half = math.ceil(self.window_reach)
     return 2 * half + 2
+
+  @property
+  def num_big_windows(self) -> int:
+    """Particles stamped with a ``window``-sized window each step."""
+    if self.small_window >= self.window:
+      return self.capacity
+    n = self.big_windows or max(1, self.capacity // 4)
+    return min(n, self.capacity)
 
   @property
   def pad(self) -> int:
@@ -261,12 +283,15 @@ class Stats:
     residuals_blocked: residual droplets not emitted for want of a free slot.
     contact_overflow: steps in which some particle touched more than
       ``max_contacts`` others (those extra contacts waited a step).
+    window_overflow: particle-steps drawn clipped because more particles needed a
+      big stamping window than ``SimConfig.num_big_windows``.
   """
 
   merges: Array
   residuals: Array
   residuals_blocked: Array
   contact_overflow: Array
+  window_overflow: Array
 
   def replace(self, **changes) -> "Stats":
     return dataclasses.replace(self, **changes)

@@ -36,10 +36,11 @@ def random_scene(config, params, seed, n=30):
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_height_and_id_map_match_numpy_reference(seed, params):
-  config = dropsim.SimConfig(height=40, width=36, capacity=48)
+  config = dropsim.SimConfig(height=40, width=36, capacity=48, big_windows=24)
   state = random_scene(config, params, seed)
   assert int(jnp.sum(state.particles.n_hemispheres > 1)) > 0  # multi-hemisphere shapes
   out = stamp_jit(config, params, state)
+  assert int(out.stats.window_overflow) == 0
   ref_h, ref_ids, best = reference.height_and_ids(config, params, state)
   # Stamps are rounded down to 23 - id_bits mantissa bits (heightmap docstring);
   # float32 r^2 - d^2 loses digits near a rim, hence the absolute tolerance.
@@ -54,6 +55,22 @@ def test_height_and_id_map_match_numpy_reference(seed, params):
   stamps = reference.stamps(config, params, state.particles)
   for y, x in zip(*np.nonzero((ids != ref_ids) & covered)):
     assert stamps[ids[y, x]].get((x, y), 0.0) == pytest.approx(best[y, x], rel=rel, abs=2e-4)
+
+
+def test_too_many_big_shapes_are_counted_as_window_overflow(params):
+  config = dropsim.SimConfig(height=40, width=36, capacity=48, big_windows=4)
+  state = random_scene(config, params, 0)
+  p = state.particles
+  radius = drop_radius(config, params, p.mass, p.n_hemispheres)
+  out = stamp_jit(config, params, state)
+  assert int(out.stats.window_overflow) > 0
+  # Light resting drops fit the small windows and are still stamped exactly.
+  light = np.asarray(p.alive & (p.n_hemispheres > 0) & (radius < 2.0))
+  ref_h, ref_ids, best = reference.height_and_ids(config, params, state)
+  ids = np.asarray(out.ids)
+  for i in np.nonzero(light)[0]:
+    owned = ref_ids == i
+    assert np.all(ids[owned] == i)
 
 
 def test_hemisphere_radius_is_cbrt_3m_over_2_pi_rho(params):

@@ -18,7 +18,9 @@ Radii are converted to cells and capped at ``config.max_radius`` (the particle k
 its exact mass). The ID map is rebuilt from this step's stamps only: trails carry no
 ID (docs/paper.md).
 
-Speed: each particle stamps one fixed ``window x window`` block, and the height and
+Speed: each particle stamps one fixed-size square window (``small_window`` for shapes
+that fit one, resting drops at the defaults; ``window`` for the
+``num_big_windows`` particles that need more room), and the height and
 ID maps come from a single scatter-max of packed keys: the top bits of a key are the
 stamp height's float32 bits (positive floats order like their bit patterns), the low
 ``config.id_bits`` bits the particle slot. Stamp heights are therefore rounded down
@@ -30,6 +32,7 @@ from __future__ import annotations
 
 import functools
 import math
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -73,34 +76,80 @@ def stamp_primitives(config: SimConfig, params: Params, p: Particles):
   return start, centres, radii
 
 
-def window_origin(config: SimConfig, start: jax.Array, end: jax.Array,
-                  radii: jax.Array) -> jax.Array:
-  """(n, 2) int32 top-left cell (x, y) of each particle's stamping window.
+class WindowClass(NamedTuple):
+  """Particles stamped with windows of one size."""
+  slots: jax.Array   # (m,) int32 particle slots
+  origin: jax.Array  # (m, 2) int32 top-left cell (x, y) of each window
+  size: int          # static side of the square windows, cells
 
-  The window is centred on the bounding box of the used primitives' centres; origins
-  are clamped to the padded scratch grid.
+
+class WindowPlan(NamedTuple):
+  """Where every particle's stamping window lies (shared by stamping and merging)."""
+  start: jax.Array   # (n, max_hemispheres, 2) primitive starts, cells
+  end: jax.Array     # (n, max_hemispheres, 2) primitive ends, cells
+  radii: jax.Array   # (n, max_hemispheres) primitive radii, cells
+  classes: tuple     # WindowClass, ...: big windows first
+  overflow: jax.Array  # () int32, particles that needed a big window and got a small one
+
+
+def _reach(size: int) -> int:
+  """Half-width, in cells, that a window of side ``size`` covers around its centre."""
+  return (size - 2) // 2
+
+
+def _origin(config: SimConfig, centre: jax.Array, size: int) -> jax.Array:
+  origin = jnp.floor(centre).astype(jnp.int32) - _reach(size)
+  limit = jnp.array([config.width, config.height]) + config.pad - size - 2
+  return jnp.clip(origin, -config.pad + 2, limit)
+
+
+def plan_windows(config: SimConfig, params: Params, p: Particles) -> WindowPlan:
+  """Sizes and places each particle's window.
+
+  A window is centred on the bounding box of the particle's primitives. Particles
+  whose shape fits a ``small_window`` (resting drops, at the defaults) get one; the
+  ``num_big_windows`` others that need most room get a ``window``-sized one. If more
+  particles need a big window than there are, the rest are drawn clipped to a small
+  one and counted in ``stats.window_overflow``.
   """
+  start, end, radii = stamp_primitives(config, params, p)
+  start, end, radii = (jax.lax.stop_gradient(x) for x in (start, end, radii))
   used = (radii > 0)[..., None]
   pts = jnp.concatenate([start, end], axis=1)
   used2 = jnp.concatenate([used, used], axis=1)
   lo = jnp.min(jnp.where(used2, pts, jnp.inf), axis=1)
   hi = jnp.max(jnp.where(used2, pts, -jnp.inf), axis=1)
-  centre = jnp.where(jnp.isfinite(lo), 0.5 * (lo + hi), 0.0)
-  origin = jnp.floor(jax.lax.stop_gradient(centre)).astype(jnp.int32) - math.ceil(
-      config.window_reach)
-  limit = jnp.array([config.width, config.height]) + config.pad - config.window - 2
-  return jnp.clip(origin, -config.pad + 2, limit)
+  some = jnp.isfinite(lo[:, 0])
+  centre = jnp.where(some[:, None], 0.5 * (lo + hi), 0.0)
+  half = jnp.where(some[:, None], 0.5 * (hi - lo), 0.0)
+  need = jnp.max(half, axis=1) + jnp.max(radii, axis=1)  # cells from the centre
+  n_big = config.num_big_windows
+  if n_big >= config.capacity:
+    classes = (WindowClass(jnp.arange(config.capacity, dtype=jnp.int32),
+                           _origin(config, centre, config.window), config.window),)
+    return WindowPlan(start, end, radii, classes, jnp.zeros((), jnp.int32))
+  needs_big = p.alive & (need > _reach(config.small_window))
+  order = jnp.argsort(~needs_big, stable=True).astype(jnp.int32)  # big first
+  classes = tuple(WindowClass(slots, _origin(config, centre[slots], size), size)
+                  for slots, size in ((order[:n_big], config.window),
+                                      (order[n_big:], config.small_window)))
+  overflow = jnp.maximum(jnp.sum(needs_big, dtype=jnp.int32) - n_big, 0)
+  return WindowPlan(start, end, radii, classes, overflow)
 
 
-def window_heights(config: SimConfig, start, end, radii, origin):
+def window_heights(start, end, radii, origin, size: int):
   """Stamp heights of every cell of every window.
 
+  Args:
+    start, end: (m, k, 2) primitive segments, cells; radii: (m, k) cells;
+    origin: (m, 2) int32 window corners; size: window side, cells.
+
   Returns:
-    (n, window, window) float32 cells, indexed [particle, y, x]: sqrt of the max
+    (m, size, size) float32 cells, indexed [particle, y, x]: sqrt of the max
     over primitives of r^2 - d^2, d the distance from the cell centre to the
     primitive's segment (sqrt is monotonic, so one sqrt serves all primitives).
   """
-  s = config.window
+  s = size
   ar = jnp.arange(s, dtype=jnp.float32)[None, :]
   cx = origin[:, 0, None].astype(jnp.float32) + ar  # (n, s) cell centres, x
   cy = origin[:, 1, None].astype(jnp.float32) + ar  # (n, s) cell centres, y
@@ -151,7 +200,10 @@ def _gather_rows(grid, row_start, width):
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
 def _decode_heights(mask, h_rows, key_grid, row_start, keys):
-  """Stamp heights from the packed key grid; the JVP follows each cell's winner."""
+  """Stamp heights from the packed key grid; the JVP follows each cell's winner.
+
+  h_rows, row_start, keys: tuples with one entry per window class.
+  """
   del h_rows, row_start, keys
   bits = key_grid & ~mask
   return jnp.where(key_grid >= 0, jax.lax.bitcast_convert_type(bits, jnp.float32), 0.0)
@@ -161,20 +213,18 @@ def _decode_heights(mask, h_rows, key_grid, row_start, keys):
 def _decode_heights_jvp(mask, primals, tangents):
   h_rows, key_grid, row_start, keys = primals
   out = _decode_heights(mask, h_rows, key_grid, row_start, keys)
-  won = _gather_rows(key_grid, row_start, keys.shape[1]) == keys
-  dh = _scatter_rows(jax.lax.scatter_add, jnp.zeros(key_grid.shape, h_rows.dtype),
-                     row_start, jnp.where(won, tangents[0], 0.0))
+  dh = jnp.zeros(key_grid.shape, out.dtype)
+  for dh_rows, starts, k in zip(tangents[0], row_start, keys):
+    won = _gather_rows(key_grid, starts, k.shape[1]) == k
+    dh = _scatter_rows(jax.lax.scatter_add, dh, starts, jnp.where(won, dh_rows, 0.0))
   return out, dh
 
 
-def stamp(config: SimConfig, h_win: jax.Array, origin: jax.Array,
-          residual: jax.Array | None = None):
-  """Scatters the windows into padded grids with the max rule.
+def stamp(config: SimConfig, plan: WindowPlan, residual: jax.Array | None = None):
+  """Stamps every window into padded grids with the max rule.
 
   Args:
-    h_win: (n, window, window) stamp heights, cells, [particle, y, x].
-    origin: (n, 2) int32 window corners (x, y).
-    residual: (n,) bool or None, which particles are residual droplets.
+    plan: from ``plan_windows``. residual: (n,) bool or None, residual droplets.
 
   Returns:
     heights: (height, width) float32, the highest stamp of each cell (0 if none);
@@ -184,25 +234,33 @@ def stamp(config: SimConfig, h_win: jax.Array, origin: jax.Array,
       keys, masked to residual droplets, wins exactly where the first one's
       winner is a residual droplet: no per-cell table look-up.
   """
-  n, s, _ = h_win.shape
   pad = config.pad
   hp, wp = config.height + 2 * pad, config.width + 2 * pad
   mask = (1 << config.id_bits) - 1
-  bits = _quantise_bits(config, jax.lax.stop_gradient(h_win))
-  slot = jnp.arange(n, dtype=jnp.int32)[:, None, None]
-  keys = jnp.where(bits > 0, bits | slot, -1).reshape(n * s, s)
-  ys = origin[:, 1, None] + pad + jnp.arange(s, dtype=jnp.int32)[None, :]  # (n, s)
-  row_start = (ys * wp + origin[:, 0, None] + pad).reshape(n * s, 1)
-  key_grid = _scatter_rows(jax.lax.scatter_max, jnp.full((hp * wp,), -1, jnp.int32),
-                           row_start, keys)
-  heights = _decode_heights(mask, h_win.reshape(n * s, s), key_grid, row_start, keys)
+  key_grid = jnp.full((hp * wp,), -1, jnp.int32)
+  rows, starts, keyss = [], [], []
+  for cls in plan.classes:
+    m, s = cls.slots.shape[0], cls.size
+    h_win = window_heights(plan.start[cls.slots], plan.end[cls.slots],
+                           plan.radii[cls.slots], cls.origin, s)
+    bits = _quantise_bits(config, jax.lax.stop_gradient(h_win))
+    keys = jnp.where(bits > 0, bits | cls.slots[:, None, None], -1).reshape(m * s, s)
+    ys = cls.origin[:, 1, None] + pad + jnp.arange(s, dtype=jnp.int32)[None, :]
+    row_start = (ys * wp + cls.origin[:, 0, None] + pad).reshape(m * s, 1)
+    key_grid = _scatter_rows(jax.lax.scatter_max, key_grid, row_start, keys)
+    rows.append(h_win.reshape(m * s, s))
+    starts.append(row_start)
+    keyss.append(keys)
+  heights = _decode_heights(mask, tuple(rows), key_grid, tuple(starts), tuple(keyss))
   crop = lambda g: g.reshape(hp, wp)[pad:pad + config.height, pad:pad + config.width]
   if residual is None:
     residual_cells = jnp.zeros((config.height, config.width), bool)
   else:
-    res_keys = jnp.where(jnp.repeat(residual, s)[:, None], keys, -1)
-    res_grid = _scatter_rows(jax.lax.scatter_max, jnp.full((hp * wp,), -1, jnp.int32),
-                             row_start, res_keys)
+    res_grid = jnp.full((hp * wp,), -1, jnp.int32)
+    for cls, row_start, keys in zip(plan.classes, starts, keyss):
+      flag = jnp.repeat(residual[cls.slots], cls.size)[:, None]
+      res_grid = _scatter_rows(jax.lax.scatter_max, res_grid, row_start,
+                               jnp.where(flag, keys, -1))
     residual_cells = crop((res_grid == key_grid) & (key_grid >= 0))
   key_grid = crop(key_grid)
   ids = jnp.where(key_grid >= 0, key_grid & mask, -1)
@@ -216,10 +274,12 @@ def compute_height_map(config: SimConfig, params: Params, state: State) -> State
   Differentiable in masses, positions (through the distances) and the previous H;
   the winner of each cell and the window placement are stop-gradient.
   """
-  start, end, radii = stamp_primitives(config, params, state.particles)
-  origin = window_origin(config, start, end, radii)
-  h_win = window_heights(config, start, end, radii, origin)
   p = state.particles
-  heights, ids, residual_cells = stamp(config, h_win, origin, p.residual & p.alive)
+  plan = plan_windows(config, params, p)
+  # The plan's geometry is stop-gradient; recompute it differentiably for the heights.
+  start, end, radii = stamp_primitives(config, params, p)
+  plan = plan._replace(start=start, end=end, radii=radii)
+  heights, ids, residual_cells = stamp(config, plan, p.residual & p.alive)
+  stats = state.stats.replace(window_overflow=state.stats.window_overflow + plan.overflow)
   return state.replace(height=jnp.maximum(state.height, heights), ids=ids,
-                       residual_cells=residual_cells)
+                       residual_cells=residual_cells, stats=stats)

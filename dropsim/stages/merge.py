@@ -32,8 +32,37 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from dropsim.stages.heightmap import stamp_primitives, window_origin
+from dropsim.stages.heightmap import plan_windows
 from dropsim.types import Params, SimConfig, State
+
+
+def _window_contacts(config: SimConfig, padded: jax.Array, slots: jax.Array,
+                     origin: jax.Array, size: int):
+  """Contacts of the particles ``slots`` whose windows (side ``size``) start at
+  ``origin``: (m, max_contacts) int32 slots (``capacity`` if unused), overflow (m,)."""
+  n = config.capacity
+  rim = size + 2
+  pad = config.pad
+  corner = origin - 1 + pad
+  owner = jax.vmap(lambda o: jax.lax.dynamic_slice(padded, (o[1], o[0]), (rim, rim)))(corner)
+  # (rim, rim, m): particles on the minor axis, so the shifts and the reductions
+  # below vectorise over particles.
+  owner = jnp.transpose(owner, (1, 2, 0))
+  own = jnp.pad(owner == slots, ((1, 1), (1, 1), (0, 0)))
+  rows = own[:-2] | own[1:-1] | own[2:]
+  near = rows[:, :-2] | rows[:, 1:-1] | rows[:, 2:]  # 3x3 dilation
+  cand = jnp.where(near & (owner >= 0) & (owner != slots), owner, n).reshape(-1, slots.shape[0])
+  # The smallest and the largest contact first (one reduction each), then the
+  # next smallest ones; what is left over is counted as overflow.
+  lo = jnp.min(cand, axis=0)
+  hi = jnp.max(jnp.where(cand < n, cand, -1), axis=0)
+  found = [lo, jnp.where(hi > lo, hi, n)]
+  last = lo
+  for _ in range(config.max_contacts - 2):
+    last = jnp.min(jnp.where(cand > last, cand, n), axis=0)
+    found.append(jnp.where(last < hi, last, n))
+  overflow = jnp.any((cand > last) & (cand < hi), axis=0)
+  return jnp.stack(found, axis=1), overflow
 
 
 def find_contacts(config: SimConfig, params: Params, state: State):
@@ -45,38 +74,22 @@ def find_contacts(config: SimConfig, params: Params, state: State):
   """
   p = state.particles
   n = config.capacity
-  rim = config.window + 2
-  start, end, radii = stamp_primitives(config, params, p)
-  origin = window_origin(config, start, end, radii) - 1
   h, w = config.height, config.width
-  pad = config.pad
-  padded = jnp.pad(state.ids, pad, constant_values=-1)
-  owner = jax.vmap(lambda o: jax.lax.dynamic_slice(padded, (o[1] + pad, o[0] + pad),
-                                                   (rim, rim)))(origin)
-  # (rim, rim, capacity): particles on the minor axis, so the shifts and the
-  # reductions below vectorise over particles.
-  owner = jnp.transpose(owner, (1, 2, 0))
+  plan = plan_windows(config, params, p)
+  padded = jnp.pad(state.ids, config.pad, constant_values=-1)
+  contacts = jnp.full((n, config.max_contacts), n, jnp.int32)
+  overflow = jnp.zeros((n,), bool)
+  for cls in plan.classes:
+    c, o = _window_contacts(config, padded, cls.slots, cls.origin, cls.size)
+    contacts = contacts.at[cls.slots].set(c, unique_indices=True)
+    overflow = overflow.at[cls.slots].set(o, unique_indices=True)
   slot = jnp.arange(n, dtype=jnp.int32)
-  own = jnp.pad(owner == slot, ((1, 1), (1, 1), (0, 0)))
-  rows = own[:-2] | own[1:-1] | own[2:]
-  near = rows[:, :-2] | rows[:, 1:-1] | rows[:, 2:]  # 3x3 dilation
-  cand = jnp.where(near & (owner >= 0) & (owner != slot), owner, n).reshape(-1, n)
-  # The smallest and the largest contact first (one reduction each), then the
-  # next smallest ones; what is left over is counted as overflow.
-  lo = jnp.min(cand, axis=0)
-  hi = jnp.max(jnp.where(cand < n, cand, -1), axis=0)
-  found = [lo, jnp.where(hi > lo, hi, n)]
-  last = lo
-  for _ in range(config.max_contacts - 2):
-    last = jnp.min(jnp.where(cand > last, cand, n), axis=0)
-    found.append(jnp.where(last < hi, last, n))
-  overflow = jnp.any((cand > last) & (cand < hi), axis=0)
   cell = jnp.round(p.pos).astype(jnp.int32)
   in_pane = (cell[:, 0] >= 0) & (cell[:, 0] < w) & (cell[:, 1] >= 0) & (cell[:, 1] < h)
   under = state.ids.reshape(-1).at[jnp.where(in_pane, cell[:, 1] * w + cell[:, 0], h * w)
                                    ].get(mode="fill", fill_value=-1)
-  found.append(jnp.where((under >= 0) & (under != slot), under, n))
-  contacts = jnp.stack(found, axis=1)
+  under = jnp.where((under >= 0) & (under != slot), under, n)
+  contacts = jnp.concatenate([contacts, under[:, None]], axis=1)
   return jnp.where(p.alive[:, None], contacts, n), overflow & p.alive
 
 
