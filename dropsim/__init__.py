@@ -8,6 +8,9 @@ the pane in cells of ``SimConfig.cell_size`` metres (see ``dropsim.types``).
 from dropsim.state import add_drops, init, live_count, total_mass
 from dropsim.pipeline import rollout, step
 from dropsim.types import Ledger, Params, Particles, SimConfig, State, Stats
+from dropsim.render import RenderOptions, normal_map, render
+from dropsim.checkpoint import CheckpointError, load, save
+from dropsim.config import ConfigError
 from dropsim.ensemble import (batch_size, broadcast_params, ensemble_mesh, ensemble_rollout,
                               init_ensemble, shard_ensemble, sharded_init, sharded_rollout,
                               stack_params)
@@ -16,6 +19,8 @@ __version__ = "0.1.0"
 
 __all__ = ["SimConfig", "Params", "State", "Particles", "Ledger", "Stats", "init",
            "step", "rollout", "add_drops", "total_mass", "live_count",
+           "render", "normal_map", "RenderOptions", "save", "load", "CheckpointError",
+           "ConfigError",
            "init_ensemble", "ensemble_rollout", "shard_ensemble", "sharded_init",
            "sharded_rollout", "ensemble_mesh", "stack_params", "broadcast_params",
            "batch_size"]

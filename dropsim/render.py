@@ -214,27 +214,47 @@ def sample_envmap(envmap: Array, direction: Array) -> Array:
   return _bilinear(envmap, u, v, wrap_x=True)
 
 
-def _box_blur_axis(image: Array, radius: int, axis: int) -> Array:
-  """Mean over a window of 2 radius + 1 pixels along ``axis``, edges repeated."""
-  pad = [(0, 0)] * image.ndim
-  pad[axis] = (radius + 1, radius)
-  c = jnp.cumsum(jnp.pad(image, pad, mode="edge"), axis=axis)
-  n = image.shape[axis]
-  hi = jax.lax.slice_in_dim(c, 2 * radius + 1, 2 * radius + 1 + n, axis=axis)
-  lo = jax.lax.slice_in_dim(c, 0, n, axis=axis)
-  return (hi - lo) / (2 * radius + 1)
+def _gaussian_taps(sigma: float) -> np.ndarray:
+  radius = max(1, int(math.ceil(3.0 * sigma)))
+  taps = np.exp(-0.5 * (np.arange(-radius, radius + 1) / sigma) ** 2)
+  return taps / taps.sum()
 
 
-def _gaussian_blur(image: Array, sigma: float) -> Array:
-  """Approximate Gaussian blur of (rows, cols, C), sigma in pixels: three box blurs
-  per axis (running sums, so the cost does not grow with sigma), edges repeated."""
+@functools.lru_cache(maxsize=8)
+def _blur_matrix(n: int, sigma: float) -> np.ndarray:
+  """(n, n) float32: row i holds the Gaussian weights of output pixel i, the taps
+  beyond the edges folded onto the edge pixels (edges repeated)."""
+  taps = _gaussian_taps(sigma)
+  radius = len(taps) // 2
+  m = np.zeros((n, n), np.float64)
+  rows = np.arange(n)[:, None]
+  cols = np.clip(rows + np.arange(-radius, radius + 1)[None, :], 0, n - 1)
+  np.add.at(m, (np.broadcast_to(rows, cols.shape), cols), np.broadcast_to(taps, cols.shape))
+  m = m.astype(np.float32)
+  m.setflags(write=False)
+  return m
+
+
+def _gaussian_blur(image, sigma: float, xp=jnp):
+  """Separable Gaussian blur of (rows, cols, C), sigma in pixels, edges repeated.
+
+  Two matrix products with banded (n, n) matrices: on CPU they beat a sum of
+  shifted slices several times over. ``xp=np`` runs them in NumPy, for the built-in
+  backgrounds, which would otherwise be constant-folded, slowly, when ``render`` is
+  jitted with ``background=None``.
+  """
   if sigma <= 0:
     return image
-  radius = max(1, int(round((math.sqrt(4.0 * sigma * sigma + 1.0) - 1.0) / 2.0)))
-  for axis in (0, 1):
-    for _ in range(3):
-      image = _box_blur_axis(image, radius, axis)
-  return image
+  rows, cols = image.shape[0], image.shape[1]
+  image = xp.einsum("ij,jkc->ikc", _blur_matrix(rows, float(sigma)), image)
+  return xp.einsum("kl,ilc->ikc", _blur_matrix(cols, float(sigma)), image)
+
+
+@functools.lru_cache(maxsize=8)
+def _builtin_defocused(name: str, rows: int, cols: int, sigma: float) -> np.ndarray:
+  out = _gaussian_blur(builtin_background(name, rows, cols), sigma, xp=np).astype(np.float32)
+  out.setflags(write=False)
+  return out
 
 
 def _fit_image(image, shape: tuple[int, int], what: str) -> Array:
@@ -280,6 +300,8 @@ def render(config: SimConfig, state, background=None, envmap=None, *, defocused=
   shape = opts.frame_shape(config)
   if background is None:
     background = builtin_background("city", *shape)
+    if opts.blur > 0 and defocused is None:
+      defocused = _builtin_defocused("city", *shape, opts.blur)
   if envmap is None:
     envmap = builtin_envmap("sky")
   background = _fit_image(background, shape, "background")
@@ -295,8 +317,8 @@ def render(config: SimConfig, state, background=None, envmap=None, *, defocused=
 
 
 def blur_background(background, sigma: float) -> Array:
-  """The out-of-focus background: a Gaussian blur (sigma in pixels, three box
-  passes per axis, edges repeated) of an (rows, cols, 3) image."""
+  """The out-of-focus background: a Gaussian blur (sigma in pixels, edges repeated)
+  of an (rows, cols, 3) image."""
   return _gaussian_blur(jnp.asarray(background, jnp.float32), float(sigma))
 
 

@@ -1,0 +1,225 @@
+"""§7, Fig. 16: the normal map and the renderer (Fresnel, envmap, refraction)."""
+
+import functools
+import importlib
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import dropsim
+
+# dropsim.render is the function; the module is reached through sys.modules.
+R = importlib.import_module("dropsim.render")
+
+CONFIG = dropsim.SimConfig(height=40, width=48, capacity=16)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _jitted(config, options, height, background, envmap):
+  return dropsim.render(config, height, background, envmap, **dict(options))
+
+
+def draw(config, state, background=None, envmap=None, **options):
+  """dropsim.render under jit (eager rendering is op by op, and slow)."""
+  height = state.height if isinstance(state, dropsim.State) else state
+  return _jitted(config, tuple(sorted(options.items())), height, background, envmap)
+
+
+def hemisphere(config, cx, cy, r):
+  """A height map (cells) with one hemisphere of radius r at (cx, cy)."""
+  y, x = np.mgrid[0:config.height, 0:config.width].astype(np.float64)
+  q = r * r - (x - cx) ** 2 - (y - cy) ** 2
+  return jnp.asarray(np.sqrt(np.maximum(q, 0.0)), jnp.float32)
+
+
+def test_normal_map_is_the_papers_cross_product_normalised():
+  rng = np.random.default_rng(0)
+  h = rng.uniform(0, 3, (CONFIG.height, CONFIG.width)).astype(np.float32)
+  n = np.asarray(dropsim.normal_map(CONFIG, jnp.asarray(h)))
+  p = np.pad(h.astype(np.float64), 1, mode="edge")
+  for y, x in [(0, 0), (5, 7), (20, 30), (39, 47)]:
+    hx = p[y + 1, x + 2] - p[y + 1, x]
+    hy = p[y + 2, x + 1] - p[y, x + 1]
+    ref = np.cross([2.0, 0.0, hx], [0.0, 2.0, hy])  # l = 1 cell
+    np.testing.assert_allclose(n[y, x], ref / np.linalg.norm(ref), atol=1e-6)
+  np.testing.assert_allclose(np.linalg.norm(n, axis=-1), 1.0, atol=1e-6)
+
+
+def test_normals_point_up_on_a_flat_pane_and_away_from_a_drop():
+  flat = dropsim.normal_map(CONFIG, jnp.full((CONFIG.height, CONFIG.width), 0.7))
+  chex.assert_trees_all_equal(flat, jnp.broadcast_to(jnp.array([0.0, 0.0, 1.0]), flat.shape))
+  n = np.asarray(dropsim.normal_map(CONFIG, hemisphere(CONFIG, 24, 20, 6)))
+  assert n[20, 27, 0] > 0.3 and n[20, 21, 0] < -0.3  # right of centre leans right
+  assert n[23, 24, 1] > 0.3 and n[17, 24, 1] < -0.3  # below centre leans down (+y)
+  np.testing.assert_allclose(n[20, 24], [0, 0, 1], atol=1e-6)
+
+
+def test_normal_map_accepts_a_state():
+  state = dropsim.init(CONFIG, dropsim.Params(), jax.random.key(0))
+  assert dropsim.normal_map(CONFIG, state).shape == (CONFIG.height, CONFIG.width, 3)
+  with pytest.raises(ValueError, match="shape"):
+    dropsim.normal_map(CONFIG, jnp.zeros((3, 3)))
+
+
+@pytest.mark.parametrize("scale", [1, 2])
+def test_dry_pane_shows_the_background_exactly(scale):
+  state = dropsim.init(CONFIG, dropsim.Params(), jax.random.key(0))
+  rows, cols = CONFIG.height * scale, CONFIG.width * scale
+  bg = jnp.asarray(np.random.default_rng(1).uniform(size=(rows, cols, 3)), jnp.float32)
+  chex.assert_trees_all_equal(draw(CONFIG, state, bg, scale=scale), bg)
+  # Out of focus: the dry pane is the blurred background, exactly.
+  blurred = draw(CONFIG, state, bg, scale=scale, blur=2.0)
+  chex.assert_trees_all_equal(blurred, jax.jit(R.blur_background, static_argnums=1)(bg, 2.0))
+  assert float(jnp.max(jnp.abs(blurred - bg))) > 0.05
+
+
+def test_default_background_and_envmap_are_built_in():
+  state = dropsim.init(CONFIG, dropsim.Params(), jax.random.key(0))
+  frame = draw(CONFIG, state)
+  chex.assert_trees_all_equal(frame, jnp.asarray(R.builtin_background("city", 40, 48)))
+
+
+@pytest.mark.parametrize("scale", [1, 2])
+def test_a_drop_changes_the_pixels_under_it_and_only_near_it(scale):
+  r, cx, cy = 5.0, 20.0, 18.0
+  h = hemisphere(CONFIG, cx, cy, r)
+  bg = jnp.asarray(R.builtin_background("checker", CONFIG.height * scale,
+                                        CONFIG.width * scale))
+  dry = draw(CONFIG, jnp.zeros_like(h), bg, scale=scale)
+  wet = draw(CONFIG, h, bg, scale=scale)
+  changed = np.any(np.abs(np.asarray(wet - dry)) > 1e-6, axis=-1)
+  py, px = np.mgrid[0:changed.shape[0], 0:changed.shape[1]]
+  # Pixel centres in cells (a pixel's centre is (i + 0.5) / scale - 0.5).
+  dist = np.hypot((px + 0.5) / scale - 0.5 - cx, (py + 0.5) / scale - 0.5 - cy)
+  assert changed[dist < r - 1].mean() > 0.95  # under the drop
+  # Reach: the normal stencil (one pixel), plus the cubic upsampling kernel's
+  # support (2 cells) when scale > 1.
+  reach = r + 1.0 if scale == 1 else r + 2.0 + 1.0 / scale
+  assert not changed[dist > reach].any()  # and nowhere else
+
+
+def test_drops_bend_the_background_like_lenses():
+  """Under a drop the view is taken from far away (refraction), inverted."""
+  h = hemisphere(CONFIG, 24, 20, 6)
+  rows = np.arange(CONFIG.height, dtype=np.float32)
+  bg = jnp.asarray(np.broadcast_to((rows / rows.max())[:, None, None],
+                                   (CONFIG.height, CONFIG.width, 3)).copy())
+  frame = np.asarray(draw(CONFIG, h, bg, refraction=12.0, rim=0.0, specular=0.0,
+                          reflection=0.0, tint=(1.0, 1.0, 1.0)))
+  # The background brightens downwards; through the drop it brightens upwards.
+  assert frame[23, 24, 0] < frame[17, 24, 0]
+  assert np.asarray(bg)[23, 24, 0] > np.asarray(bg)[17, 24, 0]
+
+
+def test_render_under_jit_and_vmap_matches_eager():
+  one = dropsim.init(CONFIG, dropsim.Params(), jax.random.key(0))
+  states = jax.tree.map(lambda x: jnp.stack([x] * 3), one)
+  rng = np.random.default_rng(3)
+  states = states.replace(height=jnp.asarray(
+      rng.uniform(0, 3, (3, CONFIG.height, CONFIG.width)) *
+      (rng.uniform(size=(3, CONFIG.height, CONFIG.width)) < 0.3), jnp.float32))
+  one_frame = functools.partial(dropsim.render, CONFIG, scale=2, blur=1.5)
+  batched = jax.jit(jax.vmap(one_frame))(states)
+  assert batched.shape == (3, 80, 96, 3) and batched.dtype == jnp.float32
+  for i in range(3):
+    one = jax.tree.map(lambda x: x[i], states)
+    np.testing.assert_allclose(batched[i], draw(CONFIG, one, scale=2, blur=1.5), atol=1e-4)
+  assert float(batched.min()) >= 0.0 and float(batched.max()) <= 1.0
+
+
+def test_render_traces_once_per_option_set():
+  @jax.jit
+  @chex.assert_max_traces(n=1)
+  def draw(h):
+    return dropsim.render(CONFIG, h, scale=1)
+
+  h = hemisphere(CONFIG, 10, 10, 4)
+  draw(h)
+  draw(h * 0.5)  # new values, same shapes: no retrace
+
+
+def test_gradients_wrt_height_background_and_envmap_are_finite():
+  h = hemisphere(CONFIG, 24, 20, 6) + hemisphere(CONFIG, 8, 8, 3)
+  # Mid-range colours and no glint: nothing is clipped. A smooth background keeps
+  # the kinks of bilinear sampling (slope jumps at pixel centres) small, so that
+  # central differences can check the derivative through the refraction.
+  y, x = np.mgrid[0:CONFIG.height, 0:CONFIG.width]
+  bg = jnp.asarray(np.stack([0.5 + 0.2 * np.sin(x / 6.0), 0.5 + 0.2 * np.cos(y / 5.0),
+                             0.4 + 0.1 * np.sin((x + y) / 9.0)], -1), jnp.float32)
+  env = 0.5 * jnp.asarray(R.builtin_envmap("room", 16, 32)) / 1.5
+  weights = jnp.asarray(np.random.default_rng(0).uniform(size=(CONFIG.height, CONFIG.width, 3)),
+                        jnp.float32)
+
+  def frame(h, bg, env):
+    return draw(CONFIG, h, bg, env, blur=1.0, specular=0.0)
+
+  def loss(h, bg, env):
+    return jnp.sum(weights * frame(h, bg, env))
+
+  def central(dh=0.0, dbg=0.0, eps=1e-2):  # in float64, from the frames
+    hi = np.asarray(frame(h + eps * dh, bg + eps * dbg, env), np.float64)
+    lo = np.asarray(frame(h - eps * dh, bg - eps * dbg, env), np.float64)
+    return float(np.sum(np.asarray(weights, np.float64) * (hi - lo)) / (2 * eps))
+
+  gh, gbg, genv = jax.jit(jax.grad(loss, argnums=(0, 1, 2)))(h, bg, env)
+  chex.assert_tree_all_finite((gh, gbg, genv))
+  assert float(jnp.abs(gh).sum()) > 0 and float(jnp.abs(genv).sum()) > 0
+  # The frame is linear in the background: the gradient is exact there.
+  direction = jnp.asarray(np.random.default_rng(1).normal(size=bg.shape), jnp.float32)
+  np.testing.assert_allclose(central(dbg=direction), jnp.sum(gbg * direction), rtol=1e-3)
+  # A directional derivative in H matches central differences where H is smooth.
+  dh = jnp.where(h > 1.0, jnp.asarray(np.random.default_rng(2).normal(size=h.shape),
+                                      jnp.float32), 0.0)
+  np.testing.assert_allclose(central(dh=dh, eps=1e-3), jnp.sum(gh * dh), rtol=0.05)
+
+
+def test_sample_envmap_orientation():
+  env = np.zeros((8, 16, 3), np.float32)
+  env[0] = [1, 0, 0]    # the top row: straight up
+  env[-1] = [0, 1, 0]   # the bottom row: straight down
+  env[:, 7:9] += [0, 0, 1]  # the middle columns: towards the viewer (+z)
+  env = jnp.asarray(env)
+  up, down, back = jax.jit(jax.vmap(R.sample_envmap, (None, 0)))(
+      env, jnp.array([[0.0, -1.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]))
+  assert float(up[0]) > 0.4 and float(up[1]) == 0.0
+  assert float(down[1]) > 0.4 and float(down[0]) == 0.0
+  assert float(back[2]) == pytest.approx(1.0)
+  g = jax.jit(jax.grad(lambda d: jnp.sum(R.sample_envmap(env, d))))(
+      jnp.array([0.0, -1.0, 0.0]))
+  chex.assert_tree_all_finite(g)  # atan2 at the pole is guarded
+
+
+@pytest.mark.parametrize("name", R.BACKGROUNDS)
+def test_builtin_backgrounds_are_deterministic_rgb_images(name):
+  a = R.builtin_background(name, 24, 32)
+  assert a.shape == (24, 32, 3) and a.dtype == np.float32
+  assert a.min() >= 0.0 and a.max() <= 1.0 and a.std() > 0.02
+  R._background_cached.cache_clear()
+  np.testing.assert_array_equal(a, R.builtin_background(name, 24, 32))
+
+
+@pytest.mark.parametrize("name", R.ENVMAPS)
+def test_builtin_envmaps(name):
+  e = R.builtin_envmap(name)
+  assert e.ndim == 3 and e.shape[-1] == 3 and e.min() >= 0.0 and e.max() > 1.0
+
+
+def test_unknown_builtins_and_bad_options_are_refused():
+  with pytest.raises(ValueError, match="checker"):
+    R.builtin_background("nope", 8, 8)
+  with pytest.raises(ValueError, match="scale"):
+    dropsim.render(CONFIG, jnp.zeros((40, 48)), scale=0)
+  with pytest.raises(ValueError, match="rim"):
+    R.RenderOptions(rim=2.0)
+  with pytest.raises(TypeError):
+    dropsim.render(CONFIG, jnp.zeros((40, 48)), shinyness=3.0)
+  with pytest.raises(ValueError, match="background"):
+    dropsim.render(CONFIG, jnp.zeros((40, 48)), jnp.zeros((40, 48)))
+
+
+def test_to_uint8_rounds_and_clips():
+  x = jnp.array([[[-0.1, 0.5, 1.2]]])
+  np.testing.assert_array_equal(R.to_uint8(x), [[[0, 128, 255]]])
