@@ -1,0 +1,7 @@
+"""``python -m dropsim``: the same as the ``dropsim`` command (``dropsim.cli``)."""
+
+import sys
+
+from dropsim.cli import main
+
+sys.exit(main())

@@ -1,0 +1,507 @@
+"""Scenario files: TOML -> SimConfig, Params, a scenario and render settings; strict.
+
+A file has up to four tables, each mapping 1:1 onto a dataclass:
+
+* ``[sim]`` -> :class:`~dropsim.types.SimConfig` (static: grid, capacity, ...);
+* ``[params]`` -> :class:`~dropsim.types.Params` (physical constants, SI units);
+* ``[scenario]`` -> :class:`Scenario`: steps, frame interval, fps, seed, rain on or
+  off, output format, initial drops (``[[scenario.drops]]`` with x, y in cells, mass
+  in kg, optional vx, vy in cells/s);
+* ``[render]`` -> :class:`RenderSettings`: the :class:`~dropsim.render.RenderOptions`
+  fields plus ``background`` (a built-in name, an image path relative to the file,
+  or a list of them: one tile per background, the same rain) and ``envmap``.
+
+Every key not given takes the dataclass default. Loading is strict: an unknown key,
+a wrong type or an out-of-range value raises :class:`ConfigError` (a ValueError)
+whose message names the key and what is allowed, in one line. TOML is read with
+the standard library's ``tomllib``; :func:`to_toml` writes the resolved
+configuration back (``dropsim info``), and reading that back gives the same
+configuration.
+
+The built-in default scenario, ``configs/rain.toml``, is also embedded here
+(:data:`DEFAULT_TOML`), so ``dropsim run`` works from any install.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import pathlib
+import tomllib
+from typing import Any, Mapping
+
+from dropsim.render import BACKGROUNDS, ENVMAPS, RenderOptions
+from dropsim.types import Params, SimConfig
+
+SECTIONS = ("sim", "params", "scenario", "render")
+FORMATS = ("gif", "mp4", "png")
+
+# The built-in default, identical to configs/rain.toml (a test checks it).
+DEFAULT_TOML = """\
+# The built-in default of `dropsim run`: rain on a 256x256 pane (25.6 cm at 1 mm
+# cells), 30 s of simulated time, rendered at 2 pixels per cell over a street at
+# dusk. About a minute on two CPU cores, compile included.
+
+[scenario]
+description = "Rain on a window at dusk: drops rest, grow, merge, run and leave trails."
+steps = 6000          # 30 s at dt = 5 ms
+every = 40            # steps between frames (0.2 s): 151 frames
+fps = 15
+seed = 0
+rain = true
+format = "gif"
+
+[sim]
+height = 256
+width = 256
+capacity = 512
+
+[params]
+spawn_rate = 120.0    # new drops per second on the pane
+drain_rate = 4.0
+
+[render]
+scale = 2
+background = "city"
+envmap = "sky"
+blur = 5.0
+"""
+
+
+class ConfigError(ValueError):
+  """A scenario file or override that dropsim refuses; the message is one line."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Drop:
+  """One drop placed at the start: position (cells), mass (kg), velocity (cells/s)."""
+
+  x: float
+  y: float
+  mass: float
+  vx: float = 0.0
+  vy: float = 0.0
+
+
+@dataclasses.dataclass(frozen=True)
+class Scenario:
+  """What to run and how to record it.
+
+  Attributes:
+    description: free text, shown by ``dropsim info``.
+    steps: total number of steps of the run (the step counter at the end).
+    warmup: steps run before the first frame (a pane that starts wet).
+    every: steps between frames; frames are taken at warmup, warmup + every, ...
+      up to ``steps`` (so (steps - warmup) // every + 1 frames).
+    fps: frames per second of the video.
+    seed: the run's PRNG seed, ``jax.random.key(seed)``.
+    rain: rain on or off; off forces ``Params.spawn_rate`` to 0.
+    format: video format, one of gif, mp4 (needs the ``video`` extra), png
+      (a folder of frames).
+    drops: initial drops, in order.
+  """
+
+  description: str = ""
+  steps: int = 6000
+  warmup: int = 0
+  every: int = 40
+  fps: int = 15
+  seed: int = 0
+  rain: bool = True
+  format: str = "gif"
+  drops: tuple[Drop, ...] = ()
+
+  @property
+  def num_frames(self) -> int:
+    return (self.steps - self.warmup) // self.every + 1
+
+
+@dataclasses.dataclass(frozen=True)
+class RenderSettings:
+  """How frames look: the scene around the pane and the shading options."""
+
+  background: tuple[str, ...] = ("city",)
+  envmap: str = "sky"
+  options: RenderOptions = RenderOptions()
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+  """A resolved scenario file.
+
+  Attributes:
+    sim, params, scenario, render: the four tables, every default filled in
+      (``params.spawn_rate`` is 0 when the scenario turns rain off).
+    base_dir: directory that relative image paths are resolved against.
+    source: where it came from (a path, or "<built-in default>").
+    values: the resolved plain values per table, as written by :func:`to_toml`.
+  """
+
+  sim: SimConfig
+  params: Params
+  scenario: Scenario
+  render: RenderSettings
+  base_dir: str = "."
+  source: str = "<built-in default>"
+  values: Mapping[str, Mapping[str, Any]] = dataclasses.field(default_factory=dict)
+
+
+# Schema -------------------------------------------------------------------------
+
+@dataclasses.dataclass(frozen=True)
+class _Key:
+  kind: str  # "int", "float", "bool", "str", "vec3", "strs", "drops"
+  lo: float | None = None
+  hi: float | None = None
+  lo_open: bool = False
+  hi_open: bool = False
+  choices: tuple[str, ...] | None = None
+
+  def allowed(self) -> str:
+    kind = {"int": "an integer", "float": "a number", "bool": "true or false",
+            "str": "a string", "vec3": "an array of 3 numbers",
+            "strs": "a string or an array of strings",
+            "drops": "an array of tables {x, y, mass, vx, vy}"}[self.kind]
+    if self.choices:
+      return f"one of {', '.join(repr(c) for c in self.choices)}"
+    if self.lo is not None or self.hi is not None:
+      lo = "-inf" if self.lo is None else f"{self.lo:g}"
+      hi = "inf" if self.hi is None else f"{self.hi:g}"
+      kind += f" in {'(' if self.lo_open or self.lo is None else '['}{lo}, {hi}" \
+              f"{')' if self.hi_open or self.hi is None else ']'}"
+    return kind
+
+
+_I = lambda lo=None, hi=None: _Key("int", lo, hi)
+_F = lambda lo=None, hi=None, lo_open=False, hi_open=False: _Key("float", lo, hi, lo_open, hi_open)
+
+# Ranges of SimConfig and Params fields. A field missing here (added to types.py
+# later) is still type-checked; tests/test_config.py flags the gap.
+SIM_RANGES = {
+    "height": _I(3, 8192), "width": _I(3, 8192), "capacity": _I(1, 2**20),
+    "cell_size": _F(0, 1, lo_open=True), "max_radius": _F(0, 64, lo_open=True),
+    "max_step": _I(1, 64), "max_hemispheres": _I(1, 5), "max_new_drops": _I(1, 4096),
+    "max_contacts": _I(1, 64), "relaxed_direction": _Key("bool"),
+}
+PARAM_RANGES = {
+    "gravity": _F(0, 1e3), "rho": _F(0, 1e5, lo_open=True), "m_static": _F(0, 1),
+    "dt": _F(0, 1, lo_open=True), "tau_max": _F(0, 1e3, lo_open=True), "beta": _F(0, 1e3),
+    "residual_min": _F(0, 1), "residual_max": _F(0, 1), "mu": _F(0, 100, lo_open=True),
+    "eps_h": _F(0, 100), "smoothing": _F(0, 1), "erosion_rate": _F(0, 1e4),
+    "drain_rate": _F(0, 1e4), "spawn_rate": _F(0, 1e6), "rain_mass_mean": _F(0, 1),
+    "rain_mass_std": _F(0, 1), "rain_mass_min": _F(0, 1, lo_open=True),
+    "rain_mass_max": _F(0, 1, lo_open=True), "direction_temperature": _F(0, 1e3, lo_open=True),
+}
+SCENARIO_KEYS = {
+    "description": _Key("str"), "steps": _I(1, 10**9), "warmup": _I(0, 10**9),
+    "every": _I(1, 10**9), "fps": _I(1, 120), "seed": _I(0, 2**32 - 1),
+    "rain": _Key("bool"), "format": _Key("str", choices=FORMATS), "drops": _Key("drops"),
+}
+DROP_KEYS = {"x": _F(), "y": _F(), "mass": _F(0, 1, lo_open=True), "vx": _F(), "vy": _F()}
+RENDER_RANGES = {
+    "scale": _I(1, 16), "refraction": _F(0, 1e3), "blur": _F(0, 64), "f0": _F(0, 1),
+    "reflection": _F(0, 10), "specular": _F(0, 100), "shininess": _F(1, 1e5),
+    "light": _Key("vec3", -1, 1), "rim": _F(0, 1), "rim_power": _F(0, 16),
+    "wet_height": _F(1e-6, 100), "focus_height": _F(1e-6, 100), "tint": _Key("vec3", 0, 1),
+}
+
+
+def _kind_of(default) -> str:
+  if isinstance(default, bool):
+    return "bool"
+  if isinstance(default, int):
+    return "int"
+  if isinstance(default, float):
+    return "float"
+  if isinstance(default, str):
+    return "str"
+  if isinstance(default, tuple) and len(default) == 3:
+    return "vec3"
+  raise TypeError(f"no TOML kind for default {default!r}")
+
+
+def _schema(cls, ranges: Mapping[str, _Key]) -> dict[str, tuple[_Key, Any]]:
+  """Key -> (checker, default) for the fields of a dataclass."""
+  out = {}
+  for f in dataclasses.fields(cls):
+    default = f.default
+    if hasattr(default, "shape"):  # a Params default already cast (not expected)
+      default = float(default)
+    key = ranges.get(f.name, _Key(_kind_of(default)))
+    out[f.name] = (key, default)
+  return out
+
+
+def _schemas() -> dict[str, dict[str, tuple[_Key, Any]]]:
+  scenario = {name: (key, getattr(Scenario, name) if name != "drops" else ())
+              for name, key in SCENARIO_KEYS.items()}
+  render = {"background": (_Key("strs"), ("city",)), "envmap": (_Key("str"), "sky")}
+  render.update(_schema(RenderOptions, RENDER_RANGES))
+  return {"sim": _schema(SimConfig, SIM_RANGES), "params": _schema(Params, PARAM_RANGES),
+          "scenario": scenario, "render": render}
+
+
+# Checking -------------------------------------------------------------------------
+
+def _type_name(value) -> str:
+  return {bool: "a boolean", int: "an integer", float: "a number", str: "a string",
+          list: "an array", dict: "a table"}.get(type(value), type(value).__name__)
+
+
+def _is_number(v) -> bool:
+  return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _check_range(where: str, value, key: _Key) -> None:
+  bad = (not math.isfinite(value)
+         or (key.lo is not None and (value < key.lo or (key.lo_open and value == key.lo)))
+         or (key.hi is not None and (value > key.hi or (key.hi_open and value == key.hi))))
+  if bad:
+    raise ConfigError(f"{where}: {value!r} is out of range; allowed: {key.allowed()}")
+
+
+def _check(where: str, value, key: _Key):
+  """Returns the plain Python value for ``value`` or raises ConfigError."""
+  wrong = lambda: ConfigError(f"{where}: expected {key.allowed()}, got "
+                              f"{_type_name(value)} {value!r}")
+  if key.kind == "int":
+    if not isinstance(value, int) or isinstance(value, bool):
+      raise wrong()
+    _check_range(where, value, key)
+    return value
+  if key.kind == "float":
+    if not _is_number(value):
+      raise wrong()
+    _check_range(where, float(value), key)
+    return float(value)
+  if key.kind == "bool":
+    if not isinstance(value, bool):
+      raise wrong()
+    return value
+  if key.kind == "str":
+    if not isinstance(value, str):
+      raise wrong()
+    if key.choices and value not in key.choices:
+      raise ConfigError(f"{where}: {value!r} is not allowed; allowed: {key.allowed()}")
+    return value
+  if key.kind == "vec3":
+    if not isinstance(value, (list, tuple)) or len(value) != 3 or not all(
+        _is_number(v) for v in value):
+      raise wrong()
+    for i, v in enumerate(value):
+      _check_range(f"{where}[{i}]", float(v), _Key("float", key.lo, key.hi))
+    return tuple(float(v) for v in value)
+  if key.kind == "strs":
+    if isinstance(value, str):
+      value = [value]
+    if (not isinstance(value, (list, tuple)) or not value
+        or not all(isinstance(v, str) and v for v in value)):
+      raise wrong()
+    return tuple(value)
+  if key.kind == "drops":
+    if not isinstance(value, (list, tuple)):
+      raise wrong()
+    drops = []
+    for i, d in enumerate(value):
+      if isinstance(d, Drop):
+        d = dataclasses.asdict(d)
+      if not isinstance(d, dict):
+        raise ConfigError(f"{where}[{i}]: expected a table {{x, y, mass, vx, vy}}, got "
+                          f"{_type_name(d)} {d!r}")
+      fields = {}
+      for name, v in d.items():
+        if name not in DROP_KEYS:
+          raise ConfigError(f"{where}[{i}].{name}: unknown key; allowed keys: "
+                            f"{', '.join(DROP_KEYS)}")
+        fields[name] = _check(f"{where}[{i}].{name}", v, DROP_KEYS[name])
+      for name in ("x", "y", "mass"):
+        if name not in fields:
+          raise ConfigError(f"{where}[{i}]: missing key {name!r} (x, y in cells, "
+                            f"mass in kg)")
+      drops.append(Drop(**fields))
+    return tuple(drops)
+  raise AssertionError(key.kind)
+
+
+def _merge(base: dict, overrides: Mapping | None) -> dict:
+  out = {k: dict(v) if isinstance(v, dict) else v for k, v in base.items()}
+  for section, table in (overrides or {}).items():
+    if isinstance(table, Mapping) and isinstance(out.get(section, {}), dict):
+      out.setdefault(section, {})
+      out[section] = {**out[section], **table}
+    else:
+      out[section] = table
+  return out
+
+
+def resolve(data: Mapping[str, Any], overrides: Mapping | None = None, *,
+            source: str = "<dict>", base_dir: str = ".") -> Config:
+  """Validates a parsed TOML document (plus overrides) into a :class:`Config`.
+
+  Args:
+    data: ``{section: {key: value}}`` as ``tomllib`` returns it.
+    overrides: the same shape, applied key by key on top of ``data``.
+    source: shown in error messages.
+    base_dir: where relative image paths of ``[render]`` are resolved.
+
+  Raises:
+    ConfigError: naming the offending key and what is allowed.
+  """
+  data = _merge(dict(data), overrides)
+  schemas = _schemas()
+  values: dict[str, dict[str, Any]] = {}
+  for section, table in data.items():
+    if section not in schemas:
+      raise ConfigError(f"[{section}]: unknown table; allowed tables: "
+                        f"{', '.join(SECTIONS)}")
+    if not isinstance(table, Mapping):
+      raise ConfigError(f"{section}: expected a table [{section}], got "
+                        f"{_type_name(table)} {table!r}")
+  for section, schema in schemas.items():
+    table = data.get(section, {})
+    for name in table:
+      if name not in schema:
+        raise ConfigError(f"[{section}] {name}: unknown key; allowed keys: "
+                          f"{', '.join(sorted(schema))}")
+    values[section] = {name: (_check(f"[{section}] {name}", table[name], key)
+                              if name in table else default)
+                       for name, (key, default) in schema.items()}
+
+  p = values["params"]
+  for lo, hi in (("residual_min", "residual_max"), ("rain_mass_min", "rain_mass_max")):
+    if p[lo] > p[hi]:
+      raise ConfigError(f"[params] {lo}: {p[lo]!r} exceeds {hi} = {p[hi]!r}; allowed: "
+                        f"{lo} <= {hi}")
+  if p["dt"] > p["tau_max"] / 3:  # §4.2: dt <= tau_max / 3
+    raise ConfigError(f"[params] dt: {p['dt']!r} is out of range; allowed: dt <= "
+                      f"tau_max / 3 = {p['tau_max'] / 3:g} (§4.2)")
+  sc = values["scenario"]
+  if sc["warmup"] > sc["steps"]:
+    raise ConfigError(f"[scenario] warmup: {sc['warmup']} exceeds steps = {sc['steps']}; "
+                      "allowed: warmup <= steps")
+
+  try:
+    sim = SimConfig(**values["sim"])
+  except (ValueError, TypeError) as e:
+    raise ConfigError(f"[sim] {e}") from None
+  for i, d in enumerate(sc["drops"]):
+    for name, size in (("x", sim.width), ("y", sim.height)):
+      v = getattr(d, name)
+      if not -0.5 <= v < size - 0.5:
+        raise ConfigError(f"[scenario] drops[{i}].{name}: {v!r} is off the pane; allowed: "
+                          f"a number in [-0.5, {size - 0.5:g}) (cells)")
+  params_values = dict(p)
+  if not sc["rain"]:
+    params_values["spawn_rate"] = 0.0
+  params = Params(**params_values)
+  scenario = Scenario(**sc)
+  r = dict(values["render"])
+  if r["light"][2] <= 0:
+    raise ConfigError(f"[render] light: {list(r['light'])!r} points away from the viewer; "
+                      "allowed: 3 numbers in [-1, 1] with z > 0")
+  try:
+    options = RenderOptions(**{k: v for k, v in r.items() if k not in ("background", "envmap")})
+  except ValueError as e:
+    raise ConfigError(f"[render] {e}") from None
+  render = RenderSettings(background=r["background"], envmap=r["envmap"], options=options)
+  return Config(sim=sim, params=params, scenario=scenario, render=render,
+                base_dir=base_dir, source=source, values=values)
+
+
+def parse_override(text: str) -> tuple[str, str, Any]:
+  """Parses ``section.key=value`` (value in TOML syntax; bare words are strings)."""
+  if "=" not in text or "." not in text.split("=", 1)[0]:
+    raise ConfigError(f"--set {text}: expected SECTION.KEY=VALUE, e.g. sim.height=64")
+  path, raw = text.split("=", 1)
+  section, key = path.strip().split(".", 1)
+  try:
+    value = tomllib.loads(f"v = {raw.strip()}")["v"]
+  except tomllib.TOMLDecodeError:
+    value = raw.strip()
+  return section, key.strip(), value
+
+
+def overrides_from(pairs) -> dict:
+  """``["sim.height=64", ...]`` -> ``{"sim": {"height": 64}, ...}``."""
+  out: dict[str, dict[str, Any]] = {}
+  for text in pairs or ():
+    section, key, value = parse_override(text)
+    out.setdefault(section, {})[key] = value
+  return out
+
+
+def find_config(name: str) -> pathlib.Path | None:
+  """A scenario by path, or by name from the repository's ``configs/`` folder."""
+  path = pathlib.Path(name)
+  if path.is_file():
+    return path
+  repo = pathlib.Path(__file__).resolve().parents[1] / "configs"
+  for candidate in (repo / name, repo / f"{name}.toml"):
+    if candidate.is_file():
+      return candidate
+  return None
+
+
+def load(path: str | os.PathLike | None = None, overrides: Mapping | None = None) -> Config:
+  """Reads a scenario file (None: the built-in default) into a :class:`Config`.
+
+  ``path`` may also name a file of the repository's ``configs/`` folder, with or
+  without ``.toml`` ("merge", "window"). Raises :class:`ConfigError` for a missing
+  file, a TOML syntax error or an invalid value.
+  """
+  if path is None:
+    text, source, base_dir = DEFAULT_TOML, "<built-in default>", "."
+  else:
+    found = find_config(os.fspath(path))
+    if found is None:
+      raise ConfigError(f"{os.fspath(path)}: no such scenario file")
+    try:
+      text = found.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as e:
+      raise ConfigError(f"{found}: cannot be read ({e})") from None
+    source, base_dir = str(found), str(found.parent)
+  try:
+    data = tomllib.loads(text)
+  except tomllib.TOMLDecodeError as e:
+    raise ConfigError(f"{source}: not valid TOML: {e}") from None
+  try:
+    return resolve(data, overrides, source=source, base_dir=base_dir)
+  except ConfigError as e:
+    raise ConfigError(f"{source}: {e}") from None
+
+
+# Writing --------------------------------------------------------------------------
+
+def _toml_value(value) -> str:
+  if isinstance(value, bool):
+    return "true" if value else "false"
+  if isinstance(value, (int, float)):
+    return repr(value)
+  if isinstance(value, str):
+    return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+  if isinstance(value, Drop):
+    return "{ " + ", ".join(f"{k} = {_toml_value(v)}"
+                            for k, v in dataclasses.asdict(value).items()) + " }"
+  if isinstance(value, (tuple, list)):
+    return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+  raise TypeError(f"cannot write {value!r} as TOML")
+
+
+def to_toml(config: Config) -> str:
+  """The resolved configuration, every default filled in, as TOML text."""
+  lines = [f"# dropsim configuration resolved from {config.source}"]
+  for section in SECTIONS:
+    lines.append("")
+    lines.append(f"[{section}]")
+    for name, value in config.values[section].items():
+      if section == "scenario" and name == "drops":
+        if value:
+          lines.append("drops = [")
+          lines.extend(f"  {_toml_value(d)}," for d in value)
+          lines.append("]")
+        else:
+          lines.append("drops = []")
+      else:
+        lines.append(f"{name} = {_toml_value(value)}")
+  return "\n".join(lines) + "\n"

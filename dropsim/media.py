@@ -1,0 +1,255 @@
+"""Files in and out (imageio): frames, videos, raw maps, background images.
+
+* :func:`open_video` returns a writer that takes one uint8 frame at a time and
+  streams it to disk, so a long run never holds its frames in memory: animated GIF
+  (Pillow, always available), MP4 (H.264 through ffmpeg, needs the optional
+  ``video`` extra, ``pip install "dropsim[video]"``, which brings imageio-ffmpeg),
+  or a folder of numbered PNG files.
+* :func:`save_maps` writes the raw maps of a state (height, normal, ID) to ``.npz``
+  for game engines and training sets.
+* :func:`load_image` reads any image file imageio can read, or names a built-in
+  procedural image (``builtin_background`` of ``dropsim/render.py``).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import pathlib
+from typing import Protocol
+
+import numpy as np
+
+from dropsim.render import (BACKGROUNDS, ENVMAPS, builtin_background, builtin_envmap,
+                            normal_map)
+from dropsim.types import SimConfig, State
+
+VIDEO_EXTRA = 'pip install "dropsim[video]"'
+EXTENSIONS = {"gif": ".gif", "mp4": ".mp4", "png": ""}
+
+
+class MissingExtraError(RuntimeError):
+  """An output format needs an optional dependency that is not installed."""
+
+
+class FrameWriter(Protocol):
+  path: pathlib.Path
+  count: int
+
+  def append(self, frame: np.ndarray) -> None: ...
+  def close(self) -> None: ...
+
+
+def has_ffmpeg() -> bool:
+  """Whether MP4 output is available (the imageio-ffmpeg package is installed)."""
+  return importlib.util.find_spec("imageio_ffmpeg") is not None
+
+
+def check_format(fmt: str) -> None:
+  """Raises MissingExtraError (naming the extra) if ``fmt`` cannot be written here."""
+  if fmt not in EXTENSIONS:
+    raise ValueError(f"unknown video format {fmt!r}; allowed: {', '.join(EXTENSIONS)}")
+  if fmt == "mp4" and not has_ffmpeg():
+    raise MissingExtraError(f"MP4 output needs imageio-ffmpeg, which is not installed: "
+                            f"run {VIDEO_EXTRA} (or use --format gif)")
+
+
+def _as_uint8(frame) -> np.ndarray:
+  frame = np.asarray(frame)
+  if frame.dtype != np.uint8:
+    frame = np.round(np.clip(frame, 0.0, 1.0) * 255.0).astype(np.uint8)
+  if frame.ndim != 3 or frame.shape[-1] != 3:
+    raise ValueError(f"a frame must be (rows, cols, 3), got shape {frame.shape}")
+  return frame
+
+
+class _Writer:
+  def __init__(self, path: pathlib.Path):
+    self.path = path
+    self.count = 0
+
+  def __enter__(self):
+    return self
+
+  def __exit__(self, *exc):
+    self.close()
+
+
+class _GifWriter(_Writer):
+  """Streams frames into an animated GIF: each frame is quantised to its own
+  256-colour palette and written at once (imageio's streaming GIF-PIL writer)."""
+
+  def __init__(self, path, fps):
+    super().__init__(path)
+    import imageio.v2 as iio2
+    self._w = iio2.get_writer(path, format="GIF-PIL", mode="I", duration=1.0 / fps,
+                              loop=0, subrectangles=False)
+
+  def append(self, frame):
+    self._w.append_data(_as_uint8(frame))
+    self.count += 1
+
+  def close(self):
+    if self._w is not None:
+      self._w.close()
+      self._w = None
+
+
+class _Mp4Writer(_Writer):
+  """Pipes frames to ffmpeg (H.264, yuv420p): odd sizes are padded to even."""
+
+  def __init__(self, path, fps):
+    super().__init__(path)
+    check_format("mp4")
+    import imageio.v2 as iio2
+    self._w = iio2.get_writer(path, format="FFMPEG", mode="I", fps=fps, codec="libx264",
+                              quality=8, pixelformat="yuv420p", macro_block_size=1,
+                              ffmpeg_log_level="error")
+
+  def append(self, frame):
+    frame = _as_uint8(frame)
+    pad_r, pad_c = frame.shape[0] % 2, frame.shape[1] % 2
+    if pad_r or pad_c:
+      frame = np.pad(frame, ((0, pad_r), (0, pad_c), (0, 0)), mode="edge")
+    self._w.append_data(frame)
+    self.count += 1
+
+  def close(self):
+    if self._w is not None:
+      self._w.close()
+      self._w = None
+
+
+class _PngWriter(_Writer):
+  """One PNG file per frame, ``frame_00000.png``, ... in a folder."""
+
+  def __init__(self, path):
+    super().__init__(path)
+    path.mkdir(parents=True, exist_ok=True)
+
+  def append(self, frame):
+    write_png(self.path / f"frame_{self.count:05d}.png", frame)
+    self.count += 1
+
+  def close(self):
+    pass
+
+
+def open_video(path, fmt: str, fps: int) -> FrameWriter:
+  """A streaming frame writer.
+
+  Args:
+    path: the video file (gif, mp4) or the folder of frames (png).
+    fmt: "gif", "mp4" or "png".
+    fps: frames per second (gif, mp4).
+
+  Returns:
+    A writer with ``append(frame)`` (uint8 or float in [0, 1], (rows, cols, 3)),
+    ``close()``, ``count`` and ``path``; also a context manager.
+
+  Raises:
+    MissingExtraError: for mp4 without imageio-ffmpeg; the message says what to
+      install.
+  """
+  check_format(fmt)
+  path = pathlib.Path(path)
+  if fmt == "png":
+    return _PngWriter(path)
+  path.parent.mkdir(parents=True, exist_ok=True)
+  if fmt == "gif":
+    return _GifWriter(path, fps)
+  return _Mp4Writer(path, fps)
+
+
+def write_png(path, frame) -> pathlib.Path:
+  """Writes one frame as PNG; returns the path."""
+  import imageio.v3 as iio
+  path = pathlib.Path(path)
+  path.parent.mkdir(parents=True, exist_ok=True)
+  iio.imwrite(path, _as_uint8(frame), extension=".png")
+  return path
+
+
+def count_frames(path) -> int:
+  """Number of frames in a video file (or PNG files in a frame folder)."""
+  path = pathlib.Path(path)
+  if path.is_dir():
+    return len(list(path.glob("frame_*.png")))
+  import imageio.v3 as iio
+  if path.suffix.lower() == ".mp4":
+    return sum(1 for _ in iio.imiter(path, plugin="FFMPEG"))
+  return iio.improps(path).shape[0]
+
+
+# Raw maps -------------------------------------------------------------------------
+
+def save_maps(path, config: SimConfig, state: State) -> pathlib.Path:
+  """Writes the raw maps of a state to ``.npz``.
+
+  Arrays: ``height`` (H, W) float32 cells; ``normal`` (H, W, 3) float32 unit
+  normals (x across, y down the pane, z towards the viewer, §7); ``ids`` (H, W)
+  int32 ID map (-1: no drop); ``cell_size`` () float64 metres; ``step`` () int.
+  """
+  path = pathlib.Path(path)
+  path.parent.mkdir(parents=True, exist_ok=True)
+  height = np.asarray(state.height, np.float32)
+  normal = np.asarray(normal_map(config, state.height), np.float32)
+  with open(path, "wb") as f:
+    np.savez_compressed(f, height=height, normal=normal,
+                        ids=np.asarray(state.ids, np.int32),
+                        cell_size=np.float64(config.cell_size),
+                        step=np.int64(int(state.step)))
+  return path
+
+
+# Images ---------------------------------------------------------------------------
+
+def load_image(spec: str, shape: tuple[int, int] | None = None, base_dir: str = ".",
+               kind: str = "background") -> np.ndarray:
+  """An RGB image as (rows, cols, 3) float32 in [0, 1] (envmaps: >= 0).
+
+  Args:
+    spec: a built-in name (``dropsim.render.BACKGROUNDS`` / ``ENVMAPS``) or an image
+      file (PNG, JPEG, ...; relative paths are taken from ``base_dir``). Grey images
+      become RGB, alpha is dropped.
+    shape: (rows, cols) to resize to (bilinear), or None to keep the file's size
+      (built-in backgrounds need a shape; built-in envmaps have their own).
+    kind: "background" or "envmap", which built-ins ``spec`` may name.
+
+  Raises:
+    ValueError: the file is missing or unreadable, naming it.
+  """
+  builtins = BACKGROUNDS if kind == "background" else ENVMAPS
+  if spec in builtins:
+    if kind == "envmap":
+      return np.asarray(builtin_envmap(spec))
+    if shape is None:
+      raise ValueError("a built-in background needs a shape")
+    return np.asarray(builtin_background(spec, *shape))
+  path = pathlib.Path(spec)
+  if not path.is_absolute():
+    path = pathlib.Path(base_dir) / path
+  if not path.is_file():
+    raise ValueError(f"{kind} {spec!r}: no such built-in ({', '.join(builtins)}) and no "
+                     f"such file {os.fspath(path)!r}")
+  import imageio.v3 as iio
+  try:
+    img = np.asarray(iio.imread(path))
+  except Exception as e:  # imageio raises many kinds for unreadable files
+    raise ValueError(f"{kind} {os.fspath(path)!r} cannot be read as an image: {e}") from None
+  if img.ndim == 4:  # an animation: its first frame
+    img = img[0]
+  if img.ndim == 2:
+    img = np.stack([img] * 3, axis=-1)
+  if img.ndim != 3 or img.shape[-1] not in (1, 2, 3, 4):
+    raise ValueError(f"{kind} {os.fspath(path)!r} has shape {img.shape}, not an image")
+  if img.shape[-1] in (1, 2):
+    img = np.repeat(img[..., :1], 3, axis=-1)
+  img = img[..., :3]
+  if np.issubdtype(img.dtype, np.integer):
+    img = img.astype(np.float32) / float(np.iinfo(img.dtype).max)
+  img = img.astype(np.float32)
+  if shape is not None and img.shape[:2] != tuple(shape):
+    import jax
+    img = np.asarray(jax.image.resize(img, tuple(shape) + (3,), method="linear"))
+  return np.clip(img, 0.0, None if kind == "envmap" else 1.0)
