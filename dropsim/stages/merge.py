@@ -169,7 +169,10 @@ def merge_drops(config: SimConfig, params: Params, state: State) -> State:
       alive=p.alive & ~absorbed)
 
   new_slot = jnp.where(grouped, lowest[root], slots)
-  ids = jnp.where(state.ids >= 0, new_slot[jnp.maximum(state.ids, 0)], -1)
+  # Skip the pass over the grid in steps without a merge (a select under vmap).
+  ids = jax.lax.cond(jnp.any(absorbed),
+                     lambda ids: jnp.where(ids >= 0, new_slot[jnp.maximum(ids, 0)], -1),
+                     lambda ids: ids, state.ids)
   stats = state.stats.replace(
       merges=state.stats.merges + jnp.sum(absorbed, dtype=jnp.int32),
       contact_overflow=state.stats.contact_overflow + jnp.any(overflow).astype(jnp.int32))
