@@ -307,13 +307,6 @@ def run_stages(config, params, inputs: dict[str, dropsim.State], names: Sequence
   return out
 
 
-def _touch(x):
-  # A fresh copy of x that jax cannot forward: the output handling of a real stage.
-  if x.dtype == bool:
-    return jnp.logical_or(x, jnp.zeros((), bool))
-  return x + jnp.zeros((), x.dtype)
-
-
 def time_parts(scene: Scene, parts: dict[str, Sequence[str]], repeats: int = 50,
                min_seconds: float = 1.0) -> dict[str, dict]:
   """Times one jitted call per part: the part's stages, each on the state it gets
@@ -321,10 +314,11 @@ def time_parts(scene: Scene, parts: dict[str, Sequence[str]], repeats: int = 50,
   same carried state could have loop-invariant work hoisted out.
 
   Each call also pays the host's fixed cost of a jitted call with these inputs and
-  outputs (pytree flattening, one ``jax.Array`` per output leaf: ~0.1-0.2 ms for a
-  State out on these CPUs). It is measured with a call that only copies the same
-  states (``overhead_ms``), timed in turn with the part's calls; ``net_ms`` =
-  median - overhead median is the part's own compute.
+  outputs (flattening and unflattening the Params and State pytrees: ~0.1-0.2 ms
+  per State on these CPUs). It is measured with a call of the same signature that
+  computes nothing (it returns its input states, one scalar changed so that a
+  computation runs), timed in turn with the part's calls (``overhead_ms``);
+  ``net_ms`` = median - overhead median is the part's own compute.
   """
   inputs = stage_inputs(scene)
   results = {}
@@ -332,9 +326,9 @@ def time_parts(scene: Scene, parts: dict[str, Sequence[str]], repeats: int = 50,
     sub = {n: inputs[n] for n in names}
     fn = lambda params, sub, names=tuple(names): run_stages(scene.config, params, sub, names)
     jitted, ctime = compile_timed(fn, scene.params, sub)
-    copy = jax.jit(lambda params, sub, names=tuple(names):
-                   [jax.tree.map(_touch, sub[n]) for n in names])
-    times, base = time_interleaved([jitted, copy], scene.params, sub, repeats=repeats,
+    idle = jax.jit(lambda params, sub, names=tuple(names):
+                   [sub[n].replace(step=sub[n].step + 1) for n in names])
+    times, base = time_interleaved([jitted, idle], scene.params, sub, repeats=repeats,
                                    min_seconds=min_seconds)
     ms, over = summarize(times), summarize(base)
     results[part] = dict(stages=list(names), ms=ms, overhead_ms=over,
