@@ -9,12 +9,13 @@ Timing rules (STYLE.md, Benchmarks):
 * a number is the median of many repeats, reported with its spread (quartiles,
   min and max), because the benchmark machines are shared.
 
-Steady scenes: ``steady_scene`` builds a pane with about ``num_drops`` live
-particles, drops that have already moved for a while (trails, residual droplets,
-merged drops) and topped back up to ``num_drops``. Every timed call starts from
-that same prepared state, so the live count during timing is the prepared count
-and drifts only as much as it does within one timed chunk; ``live_counts`` reports
-that drift (min / mean / max over a chunk).
+Steady scenes: ``steady_scene`` builds a pane with ``num_drops`` live particles:
+drops that have already moved for a while (trails, residual droplets, merged
+drops), topped back up to ``num_drops`` with new drops at free places. Several such
+states of one run are kept as samples and every timed call starts from one of
+them, so the live count during timing is the target count and drifts only as much
+as it does within one timed chunk; ``live_counts`` reports that drift (min / mean
+/ max over the chunks).
 """
 
 from __future__ import annotations
@@ -131,41 +132,43 @@ def compile_timed(fn: Callable, *args, static_argnums=()) -> tuple[Callable, dic
   return jitted, dict(lower_s=t1 - t0, compile_s=t2 - t1, total_s=t2 - t0)
 
 
-def time_calls(fn: Callable, *args, repeats: int = 30, warmup: int = 3,
-               min_seconds: float = 0.0, max_repeats: int = 10_000) -> list[float]:
+def _arg_cycle(args, cycle):
+  return [tuple(a) for a in cycle] if cycle is not None else [args]
+
+
+def time_calls(fn: Callable, *args, cycle: Sequence[tuple] | None = None,
+               repeats: int = 30, warmup: int = 3, min_seconds: float = 0.0,
+               max_repeats: int = 10_000) -> list[float]:
   """Wall-clock seconds of ``repeats`` calls ``fn(*args)``, each block_until_ready.
 
-  Runs ``warmup`` untimed calls first. If ``min_seconds`` > 0, keeps repeating
-  (up to ``max_repeats``) until the timed calls add up to at least that long, so
-  that fast functions get many samples.
+  With ``cycle`` (a list of argument tuples) the calls go round those arguments
+  instead: one timing distribution over several inputs. Runs ``warmup`` untimed
+  calls first (at least one per input). If ``min_seconds`` > 0, keeps repeating (up
+  to ``max_repeats``) until the timed calls add up to at least that long, so fast
+  functions get many samples.
   """
-  for _ in range(warmup):
-    jax.block_until_ready(fn(*args))
-  times: list[float] = []
-  total = 0.0
-  while len(times) < repeats or (total < min_seconds and len(times) < max_repeats):
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn(*args))
-    dt = time.perf_counter() - t0
-    times.append(dt)
-    total += dt
-  return times
+  return time_interleaved([fn], *args, cycle=cycle, repeats=repeats, warmup=warmup,
+                          min_seconds=min_seconds, max_repeats=max_repeats)[0]
 
 
-def time_interleaved(fns: Sequence[Callable], *args, repeats: int = 30, warmup: int = 3,
-                     min_seconds: float = 0.0, max_repeats: int = 10_000) -> list[list[float]]:
+def time_interleaved(fns: Sequence[Callable], *args, cycle: Sequence[tuple] | None = None,
+                     repeats: int = 30, warmup: int = 3, min_seconds: float = 0.0,
+                     max_repeats: int = 10_000) -> list[list[float]]:
   """Like ``time_calls`` for several functions of the same arguments, called in
   turn, so that the load of a shared machine falls on all of them alike (used to
   compare a part with its call-overhead baseline)."""
-  for _ in range(warmup):
+  inputs = _arg_cycle(args, cycle)
+  for i in range(max(warmup, len(inputs))):
     for fn in fns:
-      jax.block_until_ready(fn(*args))
+      jax.block_until_ready(fn(*inputs[i % len(inputs)]))
   times: list[list[float]] = [[] for _ in fns]
-  total = 0.0
+  total, i = 0.0, 0
   while len(times[0]) < repeats or (total < min_seconds and len(times[0]) < max_repeats):
+    a = inputs[i % len(inputs)]
+    i += 1
     for fn, ts in zip(fns, times):
       t0 = time.perf_counter()
-      jax.block_until_ready(fn(*args))
+      jax.block_until_ready(fn(*a))
       ts.append(time.perf_counter() - t0)
       total += ts[-1]
   return times
@@ -192,41 +195,58 @@ def rain_masses(params: dropsim.Params, rng: np.random.Generator, n: int) -> np.
   return np.clip(m, float(params.rain_mass_min), float(params.rain_mass_max)).astype(np.float32)
 
 
-def scattered_positions(config: dropsim.SimConfig, rng: np.random.Generator,
-                        n: int) -> np.ndarray:
-  """n (x, y) positions, cells, one per cell of a jittered coarse grid, so drops
-  do not overlap while the pane has room for them (spacing > 2 radii + 2)."""
-  aspect = config.width / config.height
-  nx = max(1, math.ceil(math.sqrt(n * aspect)))
-  ny = max(1, math.ceil(n / nx))
-  sx, sy = config.width / nx, config.height / ny
-  cells = rng.choice(nx * ny, size=n, replace=nx * ny < n)
-  cx, cy = cells % nx, cells // nx
-  jitter = rng.uniform(-0.2, 0.2, (n, 2))
-  x = (cx + 0.5 + jitter[:, 0]) * sx - 0.5
-  y = (cy + 0.5 + jitter[:, 1]) * sy - 0.5
-  return np.stack([x, y], axis=1).astype(np.float32)
+def scattered_positions(config: dropsim.SimConfig, rng: np.random.Generator, n: int,
+                        occupied: np.ndarray | None = None,
+                        clearance: float | None = None) -> np.ndarray:
+  """n (x, y) positions, cells, at least ``clearance`` cells (default
+  2 max_radius + 2) from each other and from the ``occupied`` (k, 2) positions, so
+  new drops do not land on live ones and merge at once. Where the pane has no
+  room left at that clearance, it is lowered step by step (to 0 at worst)."""
+  clearance = 2 * config.max_radius + 2 if clearance is None else clearance
+  occupied = np.zeros((0, 2)) if occupied is None else np.asarray(occupied, np.float64)
+  placed: list[tuple[float, float]] = []
+  while len(placed) < n:
+    cell = max(clearance, 1.0)
+    buckets: dict[tuple[int, int], list[tuple[float, float]]] = {}
+    for x, y in list(map(tuple, occupied)) + placed:
+      buckets.setdefault((int(x // cell), int(y // cell)), []).append((x, y))
+    tries = 0
+    while len(placed) < n and tries < 30 * n:
+      tries += 1
+      x = rng.uniform(0.0, config.width - 1.0)
+      y = rng.uniform(0.0, config.height - 1.0)
+      bx, by = int(x // cell), int(y // cell)
+      near = (q for dx in (-1, 0, 1) for dy in (-1, 0, 1)
+              for q in buckets.get((bx + dx, by + dy), ()))
+      if all((x - qx) ** 2 + (y - qy) ** 2 >= clearance ** 2 for qx, qy in near):
+        placed.append((x, y))
+        buckets.setdefault((bx, by), []).append((x, y))
+    clearance = 0.0 if clearance < 2.0 else 0.8 * clearance
+  return np.asarray(placed, np.float32).reshape(n, 2)
 
 
 @dataclasses.dataclass
 class Scene:
-  """A prepared pane and the jitted ``chunk``-step rollout used to settle and time it.
+  """Prepared panes and the jitted ``chunk``-step rollout used to settle and time them.
 
-  ``run(params, state) -> (state, live)`` runs ``chunk`` steps and observes the live
-  count after each (a sum over the capacity per step: negligible next to a step);
-  ``compile`` holds its compile time (``compile_timed``), measured on its first use.
+  ``samples`` are several states of the same run, each topped up to ``num_drops``
+  live particles (``state`` is the first); timings go round them, so a number is
+  not the cost of one particular step. ``run(params, state) -> (state, live)`` runs
+  ``chunk`` steps and observes the live count after each (a sum over the capacity
+  per step: negligible next to a step); ``compile`` holds its compile time
+  (``compile_timed``), measured on its first use.
   """
   config: dropsim.SimConfig
   params: dropsim.Params
-  state: dropsim.State
+  samples: list
   num_drops: int
   chunk: int
   run: Callable
   compile: dict[str, float]
 
   @property
-  def live(self) -> int:
-    return int(dropsim.live_count(self.state))
+  def state(self) -> dropsim.State:
+    return self.samples[0]
 
 
 def chunk_rollout(config: dropsim.SimConfig, chunk: int) -> Callable:
@@ -236,56 +256,74 @@ def chunk_rollout(config: dropsim.SimConfig, chunk: int) -> Callable:
   return run
 
 
+def top_up(config, params, state, num_drops, rng, add) -> dropsim.State:
+  """Adds rain-mass drops at free places until ``num_drops`` particles are live."""
+  p = state.particles
+  alive = np.asarray(p.alive)
+  missing = num_drops - int(alive.sum())
+  if missing <= 0:
+    return state
+  pos = scattered_positions(config, rng, missing, occupied=np.asarray(p.pos)[alive])
+  return add(config, state, pos, rain_masses(params, rng, missing))
+
+
 def steady_scene(size: int, num_drops: int, *, seed: int = 0,
                  capacity: int | None = None, chunk: int = 20, settle_chunks: int = 2,
-                 rounds: int = 3, params: dropsim.Params | None = None,
+                 rounds: int = 3, num_samples: int = 3,
+                 params: dropsim.Params | None = None,
                  config_overrides: dict | None = None) -> Scene:
-  """A pane with ``num_drops`` live particles that have already been simulated.
+  """Panes with ``num_drops`` live particles that have already been simulated.
 
-  ``num_drops`` drops with rain masses are scattered over a dry pane; then
-  ``rounds`` times: ``settle_chunks * chunk`` steps are run (drops run, merge,
-  leave residual droplets and trails, leave the pane), and the pane is topped back
-  up to ``num_drops`` live particles with fresh scattered drops (or, if there are
-  more, left as is). The result has a realistic height map (trails being smoothed
-  and eroded) and about ``num_drops`` live particles, some of them moving.
+  ``num_drops`` drops with rain masses are scattered over a dry pane, apart from
+  each other; then ``rounds`` times: ``settle_chunks * chunk`` steps are run
+  (drops run, merge, leave residual droplets and trails, leave the pane) and the
+  pane is topped back up to ``num_drops`` live particles with new drops at free
+  places (``top_up``; if there are more, it is left as is). The state has a
+  realistic height map (trails being smoothed and eroded) and ``num_drops`` live
+  particles, some of them moving. ``num_samples`` such states are kept, one
+  ``chunk`` apart, each topped up.
 
   ``params.spawn_rate`` stays at its default (100 drops/s) so rain keeps running
-  (its cost is part of the step); within one timed chunk the count drifts by a
-  few particles (``Scene.run`` reports it).
+  (its cost is part of the step); within one timed chunk the count drifts by a few
+  particles (``live_counts`` reports it).
   """
   params = params or dropsim.Params()
   config = bench_config(size, num_drops, capacity, **(config_overrides or {}))
   rng = np.random.default_rng(seed)
   state = dropsim.init(config, params, jax.random.key(seed))
   add = jax.jit(dropsim.add_drops, static_argnums=0)
-  state = add(config, state, scattered_positions(config, rng, num_drops),
-              rain_masses(params, rng, num_drops))
+  state = top_up(config, params, state, num_drops, rng, add)
   run, ctime = compile_timed(chunk_rollout(config, chunk), params, state)
   for _ in range(rounds):
     for _ in range(settle_chunks):
       state, _ = run(params, state)
-    missing = num_drops - int(dropsim.live_count(state))
-    if missing > 0:
-      state = add(config, state, scattered_positions(config, rng, missing),
-                  rain_masses(params, rng, missing))
-  return Scene(config=config, params=params, state=jax.block_until_ready(state),
+    state = top_up(config, params, state, num_drops, rng, add)
+  samples = [state]
+  while len(samples) < num_samples:
+    state, _ = run(params, state)
+    state = top_up(config, params, state, num_drops, rng, add)
+    samples.append(state)
+  return Scene(config=config, params=params, samples=jax.block_until_ready(samples),
                num_drops=num_drops, chunk=chunk, run=run, compile=ctime)
 
 
 def live_counts(scene: Scene) -> dict[str, float]:
-  """Live particles at the start and after each step of one timed chunk (an
-  untimed re-run: the simulation is deterministic)."""
-  _, live = scene.run(scene.params, scene.state)
-  live = np.concatenate([[scene.live], np.asarray(live)])
+  """Live particles at the start and after each step of the timed chunks, over all
+  samples (an untimed re-run: the simulation is deterministic)."""
+  counts = []
+  for s in scene.samples:
+    _, live = scene.run(scene.params, s)
+    counts.append(np.concatenate([[int(dropsim.live_count(s))], np.asarray(live)]))
+  live = np.concatenate(counts)
   return dict(min=int(live.min()), mean=float(live.mean()), max=int(live.max()),
-              start=int(live[0]), end=int(live[-1]))
+              start=[int(c[0]) for c in counts], end=[int(c[-1]) for c in counts])
 
 
 # Steps and parts ---------------------------------------------------------------
 
-def stage_inputs(scene: Scene) -> dict[str, dropsim.State]:
-  """The state each stage of PIPELINE receives in one step from the scene's state,
-  by stage name, plus ``"end"``: the state after the last stage."""
+def stage_inputs(scene: Scene) -> list[dict[str, dropsim.State]]:
+  """For each sample state: the state each stage of PIPELINE receives in one step
+  from it, by stage name, plus ``"end"``: the state after the last stage."""
   def inputs(params, state):
     states = {}
     for name, stage in PIPELINE:
@@ -293,7 +331,8 @@ def stage_inputs(scene: Scene) -> dict[str, dropsim.State]:
       state = stage(scene.config, params, state)
     states["end"] = state
     return states
-  return jax.block_until_ready(jax.jit(inputs)(scene.params, scene.state))
+  fn = jax.jit(inputs)
+  return [jax.block_until_ready(fn(scene.params, s)) for s in scene.samples]
 
 
 def run_stages(config, params, inputs: dict[str, dropsim.State], names: Sequence[str]):
@@ -311,7 +350,8 @@ def time_parts(scene: Scene, parts: dict[str, Sequence[str]], repeats: int = 50,
                min_seconds: float = 1.0) -> dict[str, dict]:
   """Times one jitted call per part: the part's stages, each on the state it gets
   in a real step (``stage_inputs``). Not in a scan: a stage run repeatedly on the
-  same carried state could have loop-invariant work hoisted out.
+  same carried state could have loop-invariant work hoisted out. The calls go round
+  the scene's samples (several realistic states).
 
   Each call also pays the host's fixed cost of a jitted call with these inputs and
   outputs (flattening and unflattening the Params and State pytrees: ~0.1-0.2 ms
@@ -323,13 +363,13 @@ def time_parts(scene: Scene, parts: dict[str, Sequence[str]], repeats: int = 50,
   inputs = stage_inputs(scene)
   results = {}
   for part, names in parts.items():
-    sub = {n: inputs[n] for n in names}
+    subs = [{n: inp[n] for n in names} for inp in inputs]
     fn = lambda params, sub, names=tuple(names): run_stages(scene.config, params, sub, names)
-    jitted, ctime = compile_timed(fn, scene.params, sub)
+    jitted, ctime = compile_timed(fn, scene.params, subs[0])
     idle = jax.jit(lambda params, sub, names=tuple(names):
                    [sub[n].replace(step=sub[n].step + 1) for n in names])
-    times, base = time_interleaved([jitted, idle], scene.params, sub, repeats=repeats,
-                                   min_seconds=min_seconds)
+    times, base = time_interleaved([jitted, idle], cycle=[(scene.params, sub) for sub in subs],
+                                   repeats=repeats, min_seconds=min_seconds)
     ms, over = summarize(times), summarize(base)
     results[part] = dict(stages=list(names), ms=ms, overhead_ms=over,
                          net_ms=max(0.0, ms["median"] - over["median"]), compile=ctime)
@@ -350,11 +390,12 @@ def time_step(scene: Scene, *, repeats: int = 15, single: bool = True,
   if single:
     step_j, step_ct = compile_timed(dropsim.step, config, params, state, static_argnums=0)
     out["compile"]["step"] = step_ct
-  scan = time_calls(scene.run, params, state, repeats=repeats, warmup=1,
-                    min_seconds=min_seconds)
+  scan = time_calls(scene.run, cycle=[(params, s) for s in scene.samples],
+                    repeats=repeats, warmup=1, min_seconds=min_seconds)
   out["scan_ms"] = summarize([t / scene.chunk for t in scan])
   if single:
-    out["single_ms"] = summarize(time_calls(step_j, config, params, state,
-                                            repeats=single_repeats, min_seconds=min_seconds))
+    out["single_ms"] = summarize(time_calls(
+        step_j, cycle=[(config, params, s) for s in scene.samples],
+        repeats=single_repeats, min_seconds=min_seconds))
   out["live"] = live_counts(scene)
   return out
