@@ -57,6 +57,20 @@ def cpu_model() -> str:
   return platform.processor() or "unknown"
 
 
+def code_version() -> dict[str, Any]:
+  """The commit measured, and the files of ``dropsim/`` that differ from it."""
+  import subprocess
+  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+  def git(*args):
+    try:
+      return subprocess.run(["git", *args], cwd=root, capture_output=True, text=True,
+                            timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+      return ""
+  return dict(commit=git("rev-parse", "HEAD"),
+              dropsim_changed=[l for l in git("status", "--porcelain", "dropsim").splitlines()])
+
+
 def machine_info() -> dict[str, Any]:
   """What the numbers were measured on: jax version, devices, CPU, cores, load."""
   dev = jax.devices()[0]
@@ -71,7 +85,7 @@ def machine_info() -> dict[str, Any]:
       device_kind=dev.device_kind, device_count=jax.device_count(),
       cpu_model=cpu_model(), cores=cores, platform=platform.platform(),
       load_average=list(os.getloadavg()),
-      xla_flags=os.environ.get("XLA_FLAGS", ""),
+      xla_flags=os.environ.get("XLA_FLAGS", ""), code=code_version(),
       time=time.strftime("%Y-%m-%d %H:%M:%S %Z"))
 
 
@@ -399,3 +413,101 @@ def time_step(scene: Scene, *, repeats: int = 15, single: bool = True,
         repeats=single_repeats, min_seconds=min_seconds))
   out["live"] = live_counts(scene)
   return out
+
+
+# Profiles ------------------------------------------------------------------------
+
+_CONTAINERS = {"while", "conditional", "call", "async-start", "async-done"}
+
+
+def _hlo_stage_of_op(hlo_text: str) -> dict[str, tuple[str, str]]:
+  """Instruction name -> (opcode, PIPELINE stage or "(outside the stages)"), from
+  the compiled HLO's op_name metadata (the ``jax.named_scope`` of each stage).
+  Instructions XLA added without metadata (loop-carry copies, mostly) take the
+  stage of the loop or conditional whose body holds them."""
+  import re
+  stages = {name for name, _ in PIPELINE}
+  outside = "(outside the stages)"
+  inst = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+) = .*?\s([a-z][\w\-]*)\(")
+  head = re.compile(r"^\s*(?:ENTRY\s+)?%?([\w.\-]+) .*\{\s*$")
+  callee = re.compile(r"(?:body|condition|calls|to_apply|true_computation|"
+                      r"false_computation)=%?([\w.\-]+)")
+  computation = None
+  ops: dict[str, list] = {}          # name -> [opcode, stage or None, computation]
+  callers: dict[str, str] = {}       # computation -> calling instruction
+  for line in hlo_text.splitlines():
+    m = inst.match(line)
+    if not m:
+      h = head.match(line)
+      if h and " = " not in line:
+        computation = h.group(1)
+      continue
+    name, opcode = m.groups()
+    op_name = re.search(r'op_name="([^"]*)"', line)
+    parts = op_name.group(1).split("/") if op_name else []
+    stage = next((p for p in parts if p in stages), None)
+    if op_name and stage is None:
+      stage = outside
+    ops[name] = [opcode, stage, computation]
+    for c in callee.findall(line):
+      callers.setdefault(c, name)
+    br = re.search(r"branch_computations=\{([^}]*)\}", line)
+    if br:
+      for c in re.findall(r"%?([\w.\-]+)", br.group(1)):
+        callers.setdefault(c, name)
+
+  def stage_of(name, depth=0):
+    opcode, stage, comp = ops[name]
+    if stage is None and depth < 50:
+      caller = callers.get(comp)
+      stage = stage_of(caller, depth + 1) if caller in ops else outside
+      ops[name][1] = stage
+    return stage or outside
+
+  return {name: (v[0], stage_of(name)) for name, v in ops.items()}
+
+
+def profile_stages(jitted: Callable, args: tuple, *, calls: int = 3,
+                   steps_per_call: int = 1, logdir: str | None = None) -> dict[str, Any]:
+  """Where the time of ``jitted(*args)`` goes, by PIPELINE stage, from a
+  ``jax.profiler`` trace of ``calls`` calls.
+
+  Each XLA operation (thunk) in the trace is attributed to the stage whose
+  ``jax.named_scope`` its HLO metadata names; loops and conditionals are not
+  counted themselves (their bodies are). Returns per stage the op time per step,
+  ms (``calls * steps_per_call`` steps), and its share of all op time. Ops of one
+  step can run concurrently on the CPU's threads, so the shares are of op time,
+  not of wall time.
+  """
+  import glob
+  import gzip
+  import tempfile
+  logdir = logdir or tempfile.mkdtemp(prefix="dropsim-profile-")
+  hlo = jitted.lower(*args).compile().as_text()
+  ops = _hlo_stage_of_op(hlo)
+  jax.block_until_ready(jitted(*args))
+  with jax.profiler.trace(logdir):
+    for _ in range(calls):
+      jax.block_until_ready(jitted(*args))
+  traces = sorted(glob.glob(os.path.join(logdir, "plugins", "profile", "*", "*.trace.json.gz")))
+  if not traces:
+    return dict(error=f"no trace written under {logdir}")
+  with gzip.open(traces[-1]) as f:
+    events = json.load(f)
+  events = events["traceEvents"] if isinstance(events, dict) else events
+  per_stage: dict[str, float] = {}
+  matched = 0
+  for e in events:
+    if e.get("ph") != "X" or e.get("name") not in ops:
+      continue
+    opcode, stage = ops[e["name"]]
+    if opcode in _CONTAINERS:
+      continue
+    matched += 1
+    per_stage[stage] = per_stage.get(stage, 0.0) + float(e.get("dur", 0.0))
+  total = sum(per_stage.values()) or 1.0
+  steps = calls * steps_per_call
+  order = [n for n, _ in PIPELINE] + ["(outside the stages)"]
+  return dict(logdir=logdir, trace=traces[-1], ops_matched=matched,
+              op_ms_per_step={s: per_stage.get(s, 0.0) / 1e3 / steps for s in order},
+              share={s: per_stage.get(s, 0.0) / total for s in order})

@@ -9,7 +9,8 @@ Prints the live particle count during timing, the compile time of the jitted ste
 (chunk time / chunk) and of single jitted ``step`` calls (one dispatch each), as
 median [q25, q75] ms. ``--stages`` adds each PIPELINE stage timed alone on the
 state it receives in a real step, and the paper's Part A / Part B split.
-``--json PATH`` writes everything, with the machine it ran on.
+``--json PATH`` writes everything, with the machine and commit it ran on;
+``--profile DIR`` traces rollouts with jax.profiler and prints op time by stage.
 """
 
 from __future__ import annotations
@@ -40,6 +41,10 @@ def main(argv=None):
   ap.add_argument("--stages", action="store_true", help="also time each stage and part")
   ap.add_argument("--quick", action="store_true", help="few repeats: a smoke test")
   ap.add_argument("--json", default=None, help="write results to this file")
+  ap.add_argument("--profile", default=None, metavar="DIR",
+                  help="also trace 3 rollouts with jax.profiler into DIR and print "
+                       "the XLA op time by PIPELINE stage (the trace opens in "
+                       "Perfetto or TensorBoard's profile plugin)")
   args = ap.parse_args(argv)
   if args.quick:
     args.repeats, args.seconds, args.chunk = 3, 0.0, min(args.chunk, 5)
@@ -72,6 +77,19 @@ def main(argv=None):
       print(f"  {name:24s} {common.fmt(r['ms']):>26s}  "
             f"{r['overhead_ms']['median']:13.3f}  {r['net_ms']:.3f}")
     print(f"  sum over the 9 stages: {total:.3f} ms raw, {net:.3f} ms net of call overhead")
+
+  if args.profile:
+    prof = common.profile_stages(scene.run, (scene.params, scene.state), calls=3,
+                                 steps_per_call=args.chunk, logdir=args.profile)
+    res["profile"] = prof
+    if "error" in prof:
+      print(prof["error"])
+    else:
+      print(f"profile ({prof['ops_matched']} XLA ops in the trace; op time by stage, "
+            f"inside the scan):")
+      for stage, ms in prof["op_ms_per_step"].items():
+        print(f"  {stage:24s} {ms:8.3f} ms/step  {100 * prof['share'][stage]:5.1f}%")
+      print(f"  trace: {prof['trace']}")
 
   common.write_json(args.json, dict(benchmark="step", size=args.size, drops=args.drops,
                                     capacity=cfg.capacity, **res))
