@@ -53,8 +53,9 @@ class UsageError(Exception):
 
 @functools.partial(jax.jit, static_argnums=0)
 def advance(config: SimConfig, params: Params, state: State, num_steps) -> State:
-  """``num_steps`` steps in a loop whose length is traced: one compile for all chunk
-  lengths. Gives bit for bit the state of ``rollout(config, params, state, n)``."""
+  """``num_steps`` steps of ``dropsim.step`` in a loop whose length is traced: one
+  compile serves every chunk length. Random streams depend on ``state.step`` only,
+  so any chunking gives the same states bit for bit (as ``rollout`` does)."""
   return jax.lax.fori_loop(0, num_steps, lambda i, s: _step(config, params, s), state)
 
 
@@ -157,11 +158,12 @@ def _schedule(sc: _config.Scenario, start: int, checkpoint_every: int | None):
 
 
 def run(cfg: _config.Config, out_dir, *, name: str = "rain", resume=None,
-        checkpoint_every: int | None = None, quiet: bool = False) -> dict:
+        checkpoint_every: int | None = None, quiet: bool = False, announce=None) -> dict:
   """Runs a scenario and writes its files; returns {what: path} and the final state.
 
   See the module docstring for what is written. Raises UsageError for a refused
-  checkpoint or an unavailable format.
+  checkpoint, an unreadable image or an unavailable format. ``announce()``, if
+  given, is called once everything is checked, before the run starts.
   """
   sc = cfg.scenario
   try:
@@ -182,6 +184,8 @@ def run(cfg: _config.Config, out_dir, *, name: str = "rain", resume=None,
   start = int(state.step)
   if start > sc.steps:
     raise UsageError(f"the checkpoint is at step {start}, past --steps {sc.steps}")
+  if announce is not None:
+    announce()
   stops, frame_steps = _schedule(sc, start, checkpoint_every)
   total_frames = sum(1 for s in frame_steps if s >= start)
   paths = {}
@@ -272,13 +276,16 @@ def _cmd_run(args) -> int:
                      "allowed: an integer >= 1")
   name = "rain" if args.config is None else pathlib.Path(args.config).stem
   sc = cfg.scenario
-  if not args.quiet:
-    print(f"dropsim: {cfg.source}: {cfg.sim.height}x{cfg.sim.width} pane, "
-          f"{sc.steps} steps ({sc.steps * float(cfg.params.dt):g} s), "
-          f"{sc.num_frames} frames at {sc.fps} fps", file=sys.stderr)
+
+  def announce():
+    if not args.quiet:
+      print(f"dropsim: {cfg.source}: {cfg.sim.height}x{cfg.sim.width} pane, "
+            f"{sc.steps} steps ({sc.steps * float(cfg.params.dt):g} s), "
+            f"{sc.num_frames} frames at {sc.fps} fps", file=sys.stderr)
+
   t0 = time.perf_counter()
   result = run(cfg, args.out, name=name, resume=args.resume,
-               checkpoint_every=args.checkpoint_every, quiet=args.quiet)
+               checkpoint_every=args.checkpoint_every, quiet=args.quiet, announce=announce)
   state = result["state"]
   s = state.stats
   print(f"dropsim: {int(state.step)} steps in {time.perf_counter() - t0:.1f} s: "

@@ -182,7 +182,8 @@ SIM_RANGES = {
     "height": _I(3, 8192), "width": _I(3, 8192), "capacity": _I(1, 2**20),
     "cell_size": _F(0, 1, lo_open=True), "max_radius": _F(0, 64, lo_open=True),
     "max_step": _I(1, 64), "max_hemispheres": _I(1, 5), "max_new_drops": _I(1, 4096),
-    "max_contacts": _I(1, 64), "relaxed_direction": _Key("bool"),
+    "max_contacts": _I(1, 64), "small_window": _I(4, 256), "big_windows": _I(0, 2**20),
+    "relaxed_direction": _Key("bool"),
 }
 PARAM_RANGES = {
     "gravity": _F(0, 1e3), "rho": _F(0, 1e5, lo_open=True), "m_static": _F(0, 1),
@@ -404,6 +405,12 @@ def resolve(data: Mapping[str, Any], overrides: Mapping | None = None, *,
     options = RenderOptions(**{k: v for k, v in r.items() if k not in ("background", "envmap")})
   except ValueError as e:
     raise ConfigError(f"[render] {e}") from None
+  for name, specs, builtins in (("background", r["background"], BACKGROUNDS),
+                                ("envmap", (r["envmap"],), ENVMAPS)):
+    for spec in specs:
+      if spec not in builtins and not (pathlib.Path(base_dir) / spec).is_file():
+        raise ConfigError(f"[render] {name}: {spec!r} is no built-in ({', '.join(builtins)}) "
+                          f"and no such file in {base_dir!r}")
   render = RenderSettings(background=r["background"], envmap=r["envmap"], options=options)
   return Config(sim=sim, params=params, scenario=scenario, render=render,
                 base_dir=base_dir, source=source, values=values)

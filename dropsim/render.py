@@ -391,7 +391,8 @@ def _blobs(img, rng, n, radius, colours, yrange=(0.0, 1.0), strength=1.0):
 
 
 def _value_noise(rng, rows, cols, cells):
-  """Smooth noise in [0, 1]: a random coarse grid, bicubically smoothed."""
+  """Smooth noise in [0, 1]: a random coarse grid, interpolated, then blurred so
+  that no trace of the coarse grid's squares is left."""
   coarse = rng.uniform(size=(cells + 3, cells + 3)).astype(np.float32)
   y = np.linspace(1, cells + 1, rows, dtype=np.float32)
   x = np.linspace(1, cells + 1, cols, dtype=np.float32)
@@ -399,7 +400,11 @@ def _value_noise(rng, rows, cols, cells):
   ty, tx = _smoothstep(0, 1, y - y0)[:, None], _smoothstep(0, 1, x - x0)[None, :]
   a, b = coarse[y0][:, x0], coarse[y0][:, x0 + 1]
   c, d = coarse[y0 + 1][:, x0], coarse[y0 + 1][:, x0 + 1]
-  return (a * (1 - tx) + b * tx) * (1 - ty) + (c * (1 - tx) + d * tx) * ty
+  noise = (a * (1 - tx) + b * tx) * (1 - ty) + (c * (1 - tx) + d * tx) * ty
+  sigma = 0.35 * min(rows, cols) / cells
+  noise = _gaussian_blur(noise[..., None], sigma, xp=np)[..., 0]
+  lo, hi = noise.min(), noise.max()
+  return ((noise - lo) / max(hi - lo, 1e-6)).astype(np.float32)
 
 
 @functools.lru_cache(maxsize=16)
