@@ -355,8 +355,9 @@ def _shade(opts: RenderOptions, height: Array, background: Array, defocused: Arr
     light = light / np.linalg.norm(light)
     half = light + np.array([0.0, 0.0, 1.0], np.float32)
     half = half / np.linalg.norm(half)
-    n_dot_h = jnp.maximum(normal @ jnp.asarray(half), 0.0)[..., None]
-    glint = opts.specular * n_dot_h ** opts.shininess
+    n_dot_h = (normal @ jnp.asarray(half))[..., None]
+    # exp(s (x - 1)) ~ x^s near x = 1 (Blinn's lobe), one exp instead of a pow
+    glint = opts.specular * jnp.exp(opts.shininess * (n_dot_h - 1.0))
 
   transmit = (1.0 - opts.rim) + opts.rim * cos ** opts.rim_power
   tint = 1.0 + wet * (jnp.asarray(opts.tint, jnp.float32) - 1.0)
