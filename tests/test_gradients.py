@@ -48,17 +48,17 @@ def stamped_heights(log_mass, pos, prev):
 def test_stamping_gradients_match_central_differences():
   args = (jnp.zeros(3), STAMP_POS, STAMP_PREV)
   check_grads(stamped_heights, args, **FD)
-  # The max rule: a cell's height follows its winning stamp only.
-  h = stamped_heights(*args)
-  x, y = 9, 10  # inside both discs, drop 1 is higher there
-  assert 0 < h[y, x]
-  dh = jax.grad(lambda lm: stamped_heights(lm, STAMP_POS, STAMP_PREV)[y, x])(args[0])
-  assert dh[0] == 0 and dh[1] > 0 and dh[2] == 0
-  # Dead slots and cells no drop covers are flat, and finite.
-  g = jax.grad(lambda lm, pos: jnp.sum(stamped_heights(lm, pos, STAMP_PREV) ** 2),
-               argnums=(0, 1))(*args[:2])
-  assert all(bool(jnp.all(jnp.isfinite(leaf))) for leaf in g)
-  assert bool(jnp.all(g[0] > 0))
+  # The max rule: a cell's height follows its winning stamp only. Cells no drop
+  # covers are flat, and every gradient is finite.
+  jac_mass, jac_pos, jac_prev = jax.jacrev(stamped_heights, argnums=(0, 1, 2))(*args)
+  x, y = 9, 10  # inside both discs; drop 1 is higher there
+  assert stamped_heights(*args)[y, x] > 0
+  assert jac_mass[y, x, 0] == 0 and jac_mass[y, x, 1] > 0 and jac_mass[y, x, 2] == 0
+  assert float(jnp.abs(jac_mass[0, 0]).sum() + jnp.abs(jac_pos[0, 0]).sum()) == 0
+  assert bool(jnp.all(jnp.sum(jac_mass, axis=(0, 1)) > 0))  # heavier, higher
+  assert float(jnp.abs(jac_prev).sum()) > 0  # the trail follows where the drop was
+  for jac in (jac_mass, jac_pos, jac_prev):
+    assert bool(jnp.all(jnp.isfinite(jac)))
 
 
 # --- §5.2: smoothing, erosion, drainage ---------------------------------------
@@ -98,10 +98,12 @@ def observables(params, state, affinity, log_mass, pos, mass):
                             mass * jnp.exp(log_mass))
   final, ys = dropsim.rollout(ROLL_CONFIG, params, state, ROLL_STEPS,
                               lambda s: s.particles.pos[:2, 1])
-  return jnp.stack([jnp.sum(ys[:, 0]), jnp.sum(ys[:, 1]), jnp.sum(final.height)]), final
+  obs = jnp.stack([jnp.sum(ys[:, 0]), jnp.sum(ys[:, 1]), jnp.sum(final.height)])
+  return obs, (obs, final)
 
 
-observe_jit = jax.jit(observables)
+# One compiled function serves every rollout test: it returns the Jacobian and the
+# values (the finite differences below reuse it rather than compile a forward pass).
 jacobian_jit = jax.jit(jax.jacrev(observables, argnums=(0, 2, 3, 4), has_aux=True))
 
 
@@ -120,13 +122,14 @@ def channel_scene():
 def test_rollout_gradients_match_central_differences():
   params, state, affinity, pos, mass = channel_scene()
   log_mass = jnp.zeros(4)
-  (j_params, _, j_mass, _), final = jacobian_jit(params, state, affinity, log_mass, pos, mass)
+  (j_params, _, j_mass, _), (_, final) = jacobian_jit(params, state, affinity, log_mass,
+                                                      pos, mass)
   assert bool(final.particles.alive[0]) and int(final.stats.residuals) > 0  # stayed, split
   assert float(final.particles.pos[0, 1]) > 20  # it ran
 
   def path(log_gravity, log_mass):
     p = params.replace(gravity=params.gravity * jnp.exp(log_gravity))
-    return observe_jit(p, state, affinity, log_mass, pos, mass)[0]
+    return jacobian_jit(p, state, affinity, log_mass, pos, mass)[1][0]
 
   eps = 1e-3
   fd_gravity = (path(eps, log_mass) - path(-eps, log_mass)) / (2 * eps)
@@ -148,7 +151,7 @@ def test_rollout_gradients_finite_and_nonzero_in_rain():
   state = dry_state(ROLL_CONFIG, params, seed=3)
   pos = jnp.array([[16.0, 3.0], [8.0, 10.0], [10.0, 14.0], [26.0, 40.0]])
   mass = jnp.array([2.0, 1.5, 0.5, 3.0]) * M_STATIC
-  (j_params, j_aff, j_mass, j_pos), final = jacobian_jit(
+  (j_params, j_aff, j_mass, j_pos), (_, final) = jacobian_jit(
       params, state, state.affinity, jnp.zeros(4), pos, mass)
   stats = final.stats
   assert int(stats.merges) > 0 and int(stats.residuals) > 0 and float(final.ledger.left) > 0
@@ -199,39 +202,31 @@ def test_relaxed_direction_gradients_reach_affinity_and_water():
   assert float(jnp.abs(g_aff[0]).sum()) > 0 and float(jnp.abs(g_aff[1]).sum()) == 0
   assert float(jnp.abs(g_temp).sum()) > 0
   # The hard choice is an argmax: no gradient reaches the water or the affinity.
-  hard = jax.jacrev(lambda w, a: choose_direction(HARD, params, state.replace(
-      height=water * jnp.exp(w), affinity=a)).particles.pos[:3], argnums=(0, 1))(*args[:2])
+  hard = jax.jit(jax.jacrev(lambda w, a: choose_direction(HARD, params, state.replace(
+      height=water * jnp.exp(w), affinity=a)).particles.pos[:3], argnums=(0, 1)))(*args[:2])
   assert all(float(jnp.abs(g).sum()) == 0 for g in hard)
-
-
-direction_jit = jax.jit(choose_direction, static_argnums=0)
 
 
 @functools.partial(jax.jit, static_argnums=0)
 def short_rollout(config, params, state):
-  return dropsim.rollout(config, params, state, 20, lambda s: s.particles.pos)[1]
+  return dropsim.rollout(config, params, state, 20, lambda s: s.particles.pos[:3])[1]
 
 
 def test_relaxed_mode_tends_to_hard_mode_as_temperature_falls():
-  # One step: the chosen direction converges to the argmax's, monotonically.
   params, hard_state = moving_scene(HARD)
   _, relaxed_state = moving_scene(RELAXED)
-  hard = direction_jit(HARD, params, hard_state).particles.vel[:3]
-  errors = []
-  for temperature in (1.0, 0.3, 0.1, 0.03, 0.01, 0.001):
+  hard = short_rollout(HARD, params, hard_state)
+  first, whole = [], []
+  for temperature in (1.0, 0.3, 0.1, 0.03, 0.01, 1e-4):
     p = params.replace(direction_temperature=jnp.asarray(temperature, jnp.float32))
-    relaxed = direction_jit(RELAXED, p, relaxed_state).particles.vel[:3]
-    errors.append(float(jnp.max(jnp.abs(relaxed - hard) / jnp.abs(hard).max())))
-  assert errors[0] > 0.05, errors
-  assert all(b < a for a, b in zip(errors, errors[1:-1])), errors
-  assert errors[-1] < 1e-5, errors
-  # A 20-step rollout: a soft choice takes another path, a cold one the hard path.
-  # (The softmax stays soft where two regions' scores are within ~T of a tie, and
-  # small differences can change a cell later: 1e-4 is cold enough on this path.)
-  hard = short_rollout(HARD, params, hard_state)[:, :3]
-  gap = {}
-  for temperature in (1.0, 1e-4):
-    p = params.replace(direction_temperature=jnp.asarray(temperature, jnp.float32))
-    gap[temperature] = float(jnp.max(jnp.abs(short_rollout(RELAXED, p, relaxed_state)[:, :3]
-                                             - hard)))
-  assert gap[1.0] > 0.5 and gap[1e-4] < 1e-3, gap
+    gap = jnp.abs(short_rollout(RELAXED, p, relaxed_state) - hard)
+    first.append(float(jnp.max(gap[0])))  # after one step: the choice alone
+    whole.append(float(jnp.max(gap)))
+  # One step: the relaxed move converges to the argmax's, monotonically.
+  assert first[0] > 0.05, first
+  assert all(b < a for a, b in zip(first, first[1:-1])), first
+  assert first[-1] < 1e-5, first
+  # 20 steps: a soft choice takes another path, a cold one the hard path. (The
+  # softmax stays soft where two regions' scores are within ~T of a tie, and small
+  # differences can change a cell later: 1e-4 is cold enough on this path.)
+  assert whole[0] > 0.5 and whole[-1] < 1e-3, whole
