@@ -85,6 +85,63 @@ def test_smoothing_and_erosion_gradients_match_central_differences():
   assert all(float(g) != 0 for g in grads)
 
 
+# --- §7: normal map and renderer ----------------------------------------------
+
+RENDER_CONFIG = dropsim.SimConfig(height=20, width=24, capacity=4)
+
+
+def smooth_scene(rows, cols):
+  """A smooth background and a bumpy, everywhere-wet height map (cells).
+
+  Bilinear sampling is piecewise linear between pixel centres, so a random
+  background would put a kink at every integer sample position: finite differences
+  there straddle it. A smooth background keeps the refraction term smooth.
+  """
+  yy, xx = np.mgrid[0:rows, 0:cols].astype(np.float32)
+  background = np.stack([0.5 + 0.3 * np.sin(xx / 4), 0.5 + 0.3 * np.cos(yy / 5),
+                         0.5 + 0.2 * np.sin((xx + yy) / 6)], axis=-1)
+  y, x = np.mgrid[0:20, 0:24].astype(np.float32)
+  height = (0.05 + 2.5 * np.exp(-((x - 9) ** 2 + (y - 8) ** 2) / 8)
+            + 1.5 * np.exp(-((x - 16) ** 2 + (y - 13) ** 2) / 5))
+  return jnp.asarray(background, jnp.float32), jnp.asarray(height, jnp.float32)
+
+
+def test_normal_map_gradients_match_central_differences():
+  _, height = smooth_scene(20, 24)
+  normals = jax.jit(lambda log_h: dropsim.normal_map(RENDER_CONFIG, height * jnp.exp(log_h)))
+  check_grads(normals, (jnp.zeros_like(height),), **FD)
+
+
+@pytest.mark.parametrize("options", [dict(refraction=4.0),
+                                     dict(scale=2, blur=1.5)])  # default refraction 24
+def test_render_gradients_match_central_differences(options):
+  scale = options.get("scale", 1)
+  background, height = smooth_scene(20 * scale, 24 * scale)
+  envmap = jnp.asarray(np.random.default_rng(0).uniform(0.1, 0.5, (16, 32, 3)), jnp.float32)
+
+  @jax.jit
+  def frame(log_h, background, envmap):
+    return dropsim.render(RENDER_CONFIG, height * jnp.exp(log_h), background, envmap,
+                          **options)
+
+  args = (jnp.zeros_like(height), background, envmap)
+  check_grads(frame, args, **FD)
+  grads = jax.grad(lambda *a: jnp.sum(frame(*a)), argnums=(0, 1, 2))(*args)
+  for g in grads:
+    assert bool(jnp.all(jnp.isfinite(g))) and float(jnp.abs(g).sum()) > 0
+
+
+def test_render_of_dry_pane_is_the_background_in_its_gradient_too():
+  background, _ = smooth_scene(20, 24)
+  dry = jnp.zeros((20, 24), jnp.float32)
+  jac = jax.jit(jax.jacrev(lambda h, b: dropsim.render(RENDER_CONFIG, h, b)[5, 7],
+                           argnums=(0, 1)))(dry, background)
+  assert bool(jnp.all(jnp.isfinite(jac[0])))  # water on a dry pane: finite, no NaN
+  # d pixel / d background: the identity on that pixel's colour, 0 elsewhere.
+  np.testing.assert_array_equal(jac[1][:, 5, 7], np.eye(3))
+  assert float(jnp.abs(jac[1]).sum()) == 3.0
+
+
 # --- whole rollouts ----------------------------------------------------------
 
 ROLL_CONFIG = dropsim.SimConfig(height=48, width=32, capacity=12)
