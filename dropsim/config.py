@@ -65,7 +65,8 @@ drain_rate = 4.0
 scale = 2
 background = "city"
 envmap = "sky"
-blur = 5.0
+blur = 5.0            # the street is out of focus; drops and trails show it sharp
+focus_height = 0.8
 """
 
 
