@@ -126,7 +126,8 @@ def fmt(s: dict[str, float], digits: int = 3) -> str:
   return f"{s['median']:.{digits}f} [{s['q25']:.{digits}f}, {s['q75']:.{digits}f}]"
 
 
-def compile_timed(fn: Callable, *args, static_argnums=()) -> tuple[Callable, dict[str, float]]:
+def compile_timed(fn: Callable, *args, static_argnums=(),
+                  donate_argnums=()) -> tuple[Callable, dict[str, float]]:
   """Jits ``fn``, lowers and compiles it for ``args``; returns (jitted, seconds).
 
   ``seconds`` has ``lower_s`` (tracing and lowering to StableHLO), ``compile_s``
@@ -136,8 +137,14 @@ def compile_timed(fn: Callable, *args, static_argnums=()) -> tuple[Callable, dic
   included): its first call reuses the executable just compiled, and it dispatches
   through jit's fast C++ path, unlike the ``Compiled`` object (~0.2 ms slower per
   call on these CPUs).
+
+  ``donate_argnums``: arguments whose buffers the call may reuse for its outputs,
+  as a loop ``state = f(state)`` would. Without donation XLA must copy every
+  array that passes through unchanged (the affinity map, the grids a stage does not
+  touch: ~1.5 ms per State at 1000^2 on these CPUs), which a step inside a scan
+  never does. Time such functions with ``time_calls(..., donated=...)``.
   """
-  jitted = jax.jit(fn, static_argnums=static_argnums)
+  jitted = jax.jit(fn, static_argnums=static_argnums, donate_argnums=donate_argnums)
   t0 = time.perf_counter()
   lowered = jitted.lower(*args)
   t1 = time.perf_counter()
@@ -150,39 +157,57 @@ def _arg_cycle(args, cycle):
   return [tuple(a) for a in cycle] if cycle is not None else [args]
 
 
+_copy_tree = jax.jit(lambda tree: jax.tree.map(jnp.copy, tree))
+
+
+def fresh(tree):
+  """A copy of ``tree`` in new buffers (for a call that donates its arguments)."""
+  return jax.block_until_ready(_copy_tree(tree))
+
+
+def _fresh_args(args, donated):
+  return tuple(fresh(a) if i in donated else a for i, a in enumerate(args))
+
+
 def time_calls(fn: Callable, *args, cycle: Sequence[tuple] | None = None,
-               repeats: int = 30, warmup: int = 3, min_seconds: float = 0.0,
-               max_repeats: int = 10_000) -> list[float]:
+               donated: Sequence[int] = (), repeats: int = 30, warmup: int = 3,
+               min_seconds: float = 0.0, max_repeats: int = 10_000) -> list[float]:
   """Wall-clock seconds of ``repeats`` calls ``fn(*args)``, each block_until_ready.
 
   With ``cycle`` (a list of argument tuples) the calls go round those arguments
-  instead: one timing distribution over several inputs. Runs ``warmup`` untimed
+  instead: one timing distribution over several inputs. Arguments at the positions
+  ``donated`` (donated by ``fn``) are copied before each call, outside the timing.
+  Runs ``warmup`` untimed
   calls first (at least one per input). If ``min_seconds`` > 0, keeps repeating (up
   to ``max_repeats``) until the timed calls add up to at least that long, so fast
   functions get many samples.
   """
-  return time_interleaved([fn], *args, cycle=cycle, repeats=repeats, warmup=warmup,
+  return time_interleaved([fn], *args, cycle=cycle, donated=donated, repeats=repeats,
+                          warmup=warmup,
                           min_seconds=min_seconds, max_repeats=max_repeats)[0]
 
 
 def time_interleaved(fns: Sequence[Callable], *args, cycle: Sequence[tuple] | None = None,
-                     repeats: int = 30, warmup: int = 3, min_seconds: float = 0.0,
-                     max_repeats: int = 10_000) -> list[list[float]]:
+                     donated: Sequence[int] = (), repeats: int = 30, warmup: int = 3,
+                     min_seconds: float = 0.0, max_repeats: int = 10_000
+                     ) -> list[list[float]]:
   """Like ``time_calls`` for several functions of the same arguments, called in
   turn, so that the load of a shared machine falls on all of them alike (used to
   compare a part with its call-overhead baseline)."""
   inputs = _arg_cycle(args, cycle)
+  donated = set(donated)
   for i in range(max(warmup, len(inputs))):
     for fn in fns:
-      jax.block_until_ready(fn(*inputs[i % len(inputs)]))
+      jax.block_until_ready(fn(*_fresh_args(inputs[i % len(inputs)], donated)))
   times: list[list[float]] = [[] for _ in fns]
   total, i = 0.0, 0
   while len(times[0]) < repeats or (total < min_seconds and len(times[0]) < max_repeats):
     a = inputs[i % len(inputs)]
     i += 1
     for fn, ts in zip(fns, times):
+      call_args = _fresh_args(a, donated)
       t0 = time.perf_counter()
-      jax.block_until_ready(fn(*a))
+      jax.block_until_ready(fn(*call_args))
       ts.append(time.perf_counter() - t0)
       total += ts[-1]
   return times
@@ -243,11 +268,12 @@ def scattered_positions(config: dropsim.SimConfig, rng: np.random.Generator, n: 
 class Scene:
   """Prepared panes and the jitted ``chunk``-step rollout used to settle and time them.
 
-  ``samples`` are several states of the same run, each topped up to ``num_drops``
+  ``samples`` are several states of the same run, each held at ``num_drops``
   live particles (``state`` is the first); timings go round them, so a number is
   not the cost of one particular step. ``run(params, state) -> (state, live)`` runs
   ``chunk`` steps and observes the live count after each (a sum over the capacity
-  per step: negligible next to a step); ``compile`` holds its compile time
+  per step: negligible next to a step); it **donates** ``state`` (pass
+  ``fresh(state)`` to keep it). ``compile`` holds its compile time
   (``compile_timed``), measured on its first use.
   """
   config: dropsim.SimConfig
@@ -281,6 +307,36 @@ def top_up(config, params, state, num_drops, rng, add) -> dropsim.State:
   return add(config, state, pos, rain_masses(params, rng, missing))
 
 
+def trim(state: dropsim.State, num_drops: int) -> dropsim.State:
+  """Takes surplus particles off the pane until at most ``num_drops`` are live, as
+  if they had run off: residual droplets first, the lightest first; their mass is
+  booked in ``ledger.left`` and their cells of the ID map are cleared. (Residual
+  droplets, which every moving flow leaves, and rain make a pane's count grow.)"""
+  p = state.particles
+  alive = np.asarray(p.alive)
+  surplus = int(alive.sum()) - num_drops
+  if surplus <= 0:
+    return state
+  mass = np.asarray(p.mass)
+  order = np.lexsort((mass, ~np.asarray(p.residual)))   # residuals, then by mass
+  order = order[alive[order]][:surplus]
+  gone = np.zeros_like(alive)
+  gone[order] = True
+  left = float(mass[gone].sum())
+  ids = np.asarray(state.ids)
+  ids = np.where((ids >= 0) & gone[np.clip(ids, 0, None)], -1, ids)
+  return state.replace(
+      particles=p.replace(alive=jnp.asarray(alive & ~gone),
+                          mass=jnp.asarray(np.where(gone, 0.0, mass).astype(np.float32))),
+      ids=jnp.asarray(ids, jnp.int32),
+      ledger=state.ledger.replace(left=state.ledger.left + jnp.float32(left)))
+
+
+def hold(config, params, state, num_drops, rng, add) -> dropsim.State:
+  """``num_drops`` live particles exactly: ``top_up`` or ``trim``."""
+  return trim(top_up(config, params, state, num_drops, rng, add), num_drops)
+
+
 def steady_scene(size: int, num_drops: int, *, seed: int = 0,
                  capacity: int | None = None, chunk: int = 20, settle_chunks: int = 2,
                  rounds: int = 3, num_samples: int = 3,
@@ -291,11 +347,12 @@ def steady_scene(size: int, num_drops: int, *, seed: int = 0,
   ``num_drops`` drops with rain masses are scattered over a dry pane, apart from
   each other; then ``rounds`` times: ``settle_chunks * chunk`` steps are run
   (drops run, merge, leave residual droplets and trails, leave the pane) and the
-  pane is topped back up to ``num_drops`` live particles with new drops at free
-  places (``top_up``; if there are more, it is left as is). The state has a
-  realistic height map (trails being smoothed and eroded) and ``num_drops`` live
-  particles, some of them moving. ``num_samples`` such states are kept, one
-  ``chunk`` apart, each topped up.
+  pane is brought back to ``num_drops`` live particles: topped up with new drops
+  at free places (``top_up``), or, where residual droplets and rain have made
+  more, trimmed (``trim``). The state has a realistic height map (trails being
+  smoothed and eroded) and ``num_drops`` live particles, some of them moving.
+  ``num_samples`` such states are kept, one ``chunk`` apart, each held at
+  ``num_drops``.
 
   ``params.spawn_rate`` stays at its default (100 drops/s) so rain keeps running
   (its cost is part of the step); within one timed chunk the count drifts by a few
@@ -306,16 +363,16 @@ def steady_scene(size: int, num_drops: int, *, seed: int = 0,
   rng = np.random.default_rng(seed)
   state = dropsim.init(config, params, jax.random.key(seed))
   add = jax.jit(dropsim.add_drops, static_argnums=0)
-  state = top_up(config, params, state, num_drops, rng, add)
-  run, ctime = compile_timed(chunk_rollout(config, chunk), params, state)
+  state = hold(config, params, state, num_drops, rng, add)
+  run, ctime = compile_timed(chunk_rollout(config, chunk), params, state, donate_argnums=1)
   for _ in range(rounds):
     for _ in range(settle_chunks):
       state, _ = run(params, state)
-    state = top_up(config, params, state, num_drops, rng, add)
+    state = hold(config, params, state, num_drops, rng, add)
   samples = [state]
   while len(samples) < num_samples:
-    state, _ = run(params, state)
-    state = top_up(config, params, state, num_drops, rng, add)
+    state, _ = run(params, fresh(state))   # run donates its state; keep the sample
+    state = hold(config, params, state, num_drops, rng, add)
     samples.append(state)
   return Scene(config=config, params=params, samples=jax.block_until_ready(samples),
                num_drops=num_drops, chunk=chunk, run=run, compile=ctime)
@@ -326,7 +383,7 @@ def live_counts(scene: Scene) -> dict[str, float]:
   samples (an untimed re-run: the simulation is deterministic)."""
   counts = []
   for s in scene.samples:
-    _, live = scene.run(scene.params, s)
+    _, live = scene.run(scene.params, fresh(s))
     counts.append(np.concatenate([[int(dropsim.live_count(s))], np.asarray(live)]))
   live = np.concatenate(counts)
   return dict(min=int(live.min()), mean=float(live.mean()), max=int(live.max()),
@@ -367,23 +424,25 @@ def time_parts(scene: Scene, parts: dict[str, Sequence[str]], repeats: int = 50,
   same carried state could have loop-invariant work hoisted out. The calls go round
   the scene's samples (several realistic states).
 
-  Each call also pays the host's fixed cost of a jitted call with these inputs and
-  outputs (flattening and unflattening the Params and State pytrees: ~0.1-0.2 ms
-  per State on these CPUs). It is measured with a call of the same signature that
-  computes nothing (it returns its input states, one scalar changed so that a
-  computation runs), timed in turn with the part's calls (``overhead_ms``);
-  ``net_ms`` = median - overhead median is the part's own compute.
+  The input states are donated (fresh copies each call, made outside the timing),
+  so arrays a stage leaves unchanged are passed through, not copied, as inside a
+  step. Each call still pays the host's fixed cost of a jitted call with these
+  inputs and outputs (flattening and unflattening the Params and State pytrees:
+  ~0.1-0.2 ms per State on these CPUs). It is measured with a call of the same
+  signature that computes nothing (it returns its input states, one scalar
+  changed), timed in turn with the part's calls (``overhead_ms``); ``net_ms`` =
+  median - overhead median is the part's own compute.
   """
   inputs = stage_inputs(scene)
   results = {}
   for part, names in parts.items():
     subs = [{n: inp[n] for n in names} for inp in inputs]
     fn = lambda params, sub, names=tuple(names): run_stages(scene.config, params, sub, names)
-    jitted, ctime = compile_timed(fn, scene.params, subs[0])
+    jitted, ctime = compile_timed(fn, scene.params, subs[0], donate_argnums=1)
     idle = jax.jit(lambda params, sub, names=tuple(names):
-                   [sub[n].replace(step=sub[n].step + 1) for n in names])
+                   [sub[n].replace(step=sub[n].step + 1) for n in names], donate_argnums=1)
     times, base = time_interleaved([jitted, idle], cycle=[(scene.params, sub) for sub in subs],
-                                   repeats=repeats, min_seconds=min_seconds)
+                                   donated=(1,), repeats=repeats, min_seconds=min_seconds)
     ms, over = summarize(times), summarize(base)
     results[part] = dict(stages=list(names), ms=ms, overhead_ms=over,
                          net_ms=max(0.0, ms["median"] - over["median"]), compile=ctime)
@@ -398,18 +457,21 @@ def time_step(scene: Scene, *, repeats: int = 15, single: bool = True,
   step if ``single``), ``scan_ms`` (per step: a ``chunk``-step ``lax.scan``
   rollout's time / chunk, one sample per rollout), ``single_ms`` (one jitted
   ``step`` call, dispatch included) and ``live``, the live count over a chunk.
+  Both donate the state (``state = f(state)``), so nothing is copied that the
+  step leaves unchanged.
   """
   config, params, state = scene.config, scene.params, scene.state
   out = dict(compile=dict(rollout=scene.compile), chunk=scene.chunk)
   if single:
-    step_j, step_ct = compile_timed(dropsim.step, config, params, state, static_argnums=0)
+    step_j, step_ct = compile_timed(dropsim.step, config, params, state, static_argnums=0,
+                                    donate_argnums=2)
     out["compile"]["step"] = step_ct
-  scan = time_calls(scene.run, cycle=[(params, s) for s in scene.samples],
+  scan = time_calls(scene.run, cycle=[(params, s) for s in scene.samples], donated=(1,),
                     repeats=repeats, warmup=1, min_seconds=min_seconds)
   out["scan_ms"] = summarize([t / scene.chunk for t in scan])
   if single:
     out["single_ms"] = summarize(time_calls(
-        step_j, cycle=[(config, params, s) for s in scene.samples],
+        step_j, cycle=[(config, params, s) for s in scene.samples], donated=(2,),
         repeats=single_repeats, min_seconds=min_seconds))
   out["live"] = live_counts(scene)
   return out
@@ -467,7 +529,7 @@ def _hlo_stage_of_op(hlo_text: str) -> dict[str, tuple[str, str]]:
   return {name: (v[0], stage_of(name)) for name, v in ops.items()}
 
 
-def profile_stages(jitted: Callable, args: tuple, *, calls: int = 3,
+def profile_stages(jitted: Callable, args: tuple, *, calls: int = 3, donated=(),
                    steps_per_call: int = 1, logdir: str | None = None) -> dict[str, Any]:
   """Where the time of ``jitted(*args)`` goes, by PIPELINE stage, from a
   ``jax.profiler`` trace of ``calls`` calls.
@@ -485,10 +547,12 @@ def profile_stages(jitted: Callable, args: tuple, *, calls: int = 3,
   logdir = logdir or tempfile.mkdtemp(prefix="dropsim-profile-")
   hlo = jitted.lower(*args).compile().as_text()
   ops = _hlo_stage_of_op(hlo)
-  jax.block_until_ready(jitted(*args))
+  donated = set(donated)
+  jax.block_until_ready(jitted(*_fresh_args(args, donated)))
+  inputs = [_fresh_args(args, donated) for _ in range(calls)]
   with jax.profiler.trace(logdir):
-    for _ in range(calls):
-      jax.block_until_ready(jitted(*args))
+    for a in inputs:
+      jax.block_until_ready(jitted(*a))
   traces = sorted(glob.glob(os.path.join(logdir, "plugins", "profile", "*", "*.trace.json.gz")))
   if not traces:
     return dict(error=f"no trace written under {logdir}")

@@ -79,13 +79,14 @@ def worker(args) -> dict:
   else:
     roll = lambda params, states: dropsim.ensemble_rollout(config, params, states,
                                                            args.chunk)[0]
-    run, ctime = common.compile_timed(roll, params, states)
+    run, ctime = common.compile_timed(roll, params, states, donate_argnums=1)
   rss_compiled = peak_rss_mib()
   for _ in range(args.settle):
     states = run(params, states)
   states = jax.block_until_ready(states)
   live = np.asarray(jax.vmap(dropsim.live_count)(states))
   times = common.time_calls(run, params, states, repeats=args.repeats, warmup=1,
+                            donated=() if args.devices > 1 else (1,),
                             min_seconds=args.seconds)
   ms = common.summarize(times)
   state_mib = sum(x.nbytes for x in jax.tree.leaves(states)) / 2**20

@@ -79,7 +79,7 @@ def main(argv=None):
     print(f"  sum over the 9 stages: {total:.3f} ms raw, {net:.3f} ms net of call overhead")
 
   if args.profile:
-    prof = common.profile_stages(scene.run, (scene.params, scene.state), calls=3,
+    prof = common.profile_stages(scene.run, (scene.params, scene.state), calls=3, donated=(1,),
                                  steps_per_call=args.chunk, logdir=args.profile)
     res["profile"] = prof
     if "error" in prof:
