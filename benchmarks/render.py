@@ -100,7 +100,7 @@ def main(argv=None):
                             repeats=args.repeats, min_seconds=args.min_seconds)
   results["cli_frame"] = dict(ms=common.summarize(times))
 
-  print(f"render, {size}x{size} frame, {scene}, on {common.machine_info().get('cpu', '')}")
+  print(f"render, {size}x{size} frame, {scene}, on {common.cpu_model()}")
   for name, r in results.items():
     extra = f"  (compile {r['compile']['total_s']:.1f} s)" if "compile" in r else ""
     print(f"  {name:18s} {common.fmt(r['ms'], 2)} ms{extra}")
