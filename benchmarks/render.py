@@ -21,7 +21,6 @@ time apart (``common.compile_timed``), median and quartiles of many repeats:
 from __future__ import annotations
 
 import argparse
-import functools
 import importlib
 import os
 import sys

@@ -195,7 +195,11 @@ def run(cfg: _config.Config, out_dir, *, name: str = "rain", resume=None,
   out.mkdir(parents=True, exist_ok=True)
   progress = Progress(total_frames, sc.steps, quiet)
   frame = None
-  with media.open_video(video_path, sc.format, sc.fps) as writer:
+  try:
+    writer = media.open_video(video_path, sc.format, sc.fps)
+  except media.MissingExtraError as e:
+    raise UsageError(str(e)) from None
+  with writer:
     # The host writes frame k while the device computes chunk k + 1 (async dispatch).
     pending = (start, renderer(state) if start in frame_steps else None, live_count(state))
     for stop in stops:

@@ -82,8 +82,12 @@ class _GifWriter(_Writer):
   def __init__(self, path, fps):
     super().__init__(path)
     import imageio.v2 as iio2
-    self._w = iio2.get_writer(path, format="GIF-PIL", mode="I", duration=1.0 / fps,
-                              loop=0, subrectangles=False)
+    try:
+      self._w = iio2.get_writer(path, format="GIF-PIL", mode="I", duration=1.0 / fps,
+                                loop=0, subrectangles=False)
+    except ImportError as e:  # imageio refuses Pillow 10.1-10.x for streamed GIFs
+      raise MissingExtraError(f"GIF output cannot be streamed here ({e}); run "
+                              f"pip install -U pillow, or use --format png") from None
 
   def append(self, frame):
     self._w.append_data(_as_uint8(frame))
