@@ -50,13 +50,14 @@ def test_same_key_same_run_bit_for_bit_and_different_keys_differ():
 
 def test_chunked_rollout_equals_straight_rollout():
   s0 = dropsim.add_drops(CONFIG, dry_state(CONFIG, RAIN, seed=3), [[20.0, 4.0]], [1e-3])
-  straight = rollout(CONFIG, RAIN, s0, 110, None)[0]
-  part = rollout(CONFIG, RAIN, s0, 100, None)[0]
-  chunked = rollout(CONFIG, RAIN, part, 10, None)[0]
+  # Two compiled lengths only: 60 straight, and 30 + 30.
+  straight = rollout(CONFIG, RAIN, s0, 60, None)[0]
+  part = rollout(CONFIG, RAIN, s0, 30, None)[0]
+  chunked = rollout(CONFIG, RAIN, part, 30, None)[0]
   chex.assert_trees_all_equal(straight, chunked)
-  stepped = part
+  stepped = rollout(CONFIG, RAIN, s0, 30, None)[0]
   step = jax.jit(dropsim.step, static_argnums=0)
-  for _ in range(10):
+  for _ in range(30):
     stepped = step(CONFIG, RAIN, stepped)
   chex.assert_trees_all_equal(straight, stepped)
 
