@@ -406,47 +406,84 @@ def stage_inputs(scene: Scene) -> list[dict[str, dropsim.State]]:
   return [jax.block_until_ready(fn(scene.params, s)) for s in scene.samples]
 
 
-def run_stages(config, params, inputs: dict[str, dropsim.State], names: Sequence[str]):
-  """Runs each named stage on its own realistic input: one call covers a part of the
-  step whose stages need not be contiguous (Part B straddles Part A)."""
+def segments(names: Sequence[str]) -> list[tuple[str, ...]]:
+  """Splits stage names into runs that are contiguous in PIPELINE order: Part B
+  (forces .. shapes, then merging after Part A) is two segments."""
+  order = [n for n, _ in PIPELINE]
+  unknown = set(names) - set(order)
+  if unknown:
+    raise ValueError(f"not PIPELINE stages: {sorted(unknown)}; PIPELINE has {order}")
+  idx = sorted(order.index(n) for n in names)
+  runs: list[list[int]] = []
+  for i in idx:
+    if runs and i == runs[-1][-1] + 1:
+      runs[-1].append(i)
+    else:
+      runs.append([i])
+  return [tuple(order[i] for i in run) for run in runs]
+
+
+def run_segment(config, params, state, names: Sequence[str]):
+  """Runs the contiguous stages ``names`` on ``state``, as the step does."""
   stages = dict(PIPELINE)
-  out = []
   for name in names:
     with jax.named_scope(name):
-      out.append(stages[name](config, params, inputs[name]))
-  return out
+      state = stages[name](config, params, state)
+  return state
 
 
 def time_parts(scene: Scene, parts: dict[str, Sequence[str]], repeats: int = 50,
                min_seconds: float = 1.0) -> dict[str, dict]:
-  """Times one jitted call per part: the part's stages, each on the state it gets
-  in a real step (``stage_inputs``). Not in a scan: a stage run repeatedly on the
-  same carried state could have loop-invariant work hoisted out. The calls go round
-  the scene's samples (several realistic states).
+  """Times the parts of the step, each as jitted calls over realistic states.
 
-  The input states are donated (fresh copies each call, made outside the timing),
-  so arrays a stage leaves unchanged are passed through, not copied, as inside a
-  step. Each call still pays the host's fixed cost of a jitted call with these
-  inputs and outputs (flattening and unflattening the Params and State pytrees:
-  ~0.1-0.2 ms per State on these CPUs). It is measured with a call of the same
-  signature that computes nothing (it returns its input states, one scalar
-  changed), timed in turn with the part's calls (``overhead_ms``); ``net_ms`` =
-  median - overhead median is the part's own compute.
+  A part is split into segments of stages contiguous in PIPELINE order
+  (``segments``); each segment is one jitted call on the state it receives in a
+  real step (``stage_inputs``), going round the scene's samples, and a part's time
+  is the sum of its segments' medians. Not in a scan: a stage run repeatedly on
+  the same carried state could have loop-invariant work hoisted out.
+
+  The input state is donated (a fresh copy each call, made outside the timing), so
+  arrays a stage leaves unchanged pass through instead of being copied, as inside
+  a step. Each call still pays the host's fixed cost of a jitted call taking
+  Params and a State and returning a State (~0.1-0.2 ms on these CPUs). That is
+  measured with a call of the same signature that only increments ``state.step``,
+  timed in turn with the segment's calls (``overhead_ms``); ``net_ms`` = median -
+  overhead median is the part's own compute.
   """
   inputs = stage_inputs(scene)
+  idle = jax.jit(lambda params, state: state.replace(step=state.step + 1), donate_argnums=1)
+  seg_results: dict[tuple[str, ...], dict] = {}
   results = {}
   for part, names in parts.items():
-    subs = [{n: inp[n] for n in names} for inp in inputs]
-    fn = lambda params, sub, names=tuple(names): run_stages(scene.config, params, sub, names)
-    jitted, ctime = compile_timed(fn, scene.params, subs[0], donate_argnums=1)
-    idle = jax.jit(lambda params, sub, names=tuple(names):
-                   [sub[n].replace(step=sub[n].step + 1) for n in names], donate_argnums=1)
-    times, base = time_interleaved([jitted, idle], cycle=[(scene.params, sub) for sub in subs],
-                                   donated=(1,), repeats=repeats, min_seconds=min_seconds)
-    ms, over = summarize(times), summarize(base)
-    results[part] = dict(stages=list(names), ms=ms, overhead_ms=over,
-                         net_ms=max(0.0, ms["median"] - over["median"]), compile=ctime)
+    segs = segments(names)
+    for seg in segs:
+      if seg in seg_results:
+        continue
+      cycle = [(scene.params, inp[seg[0]]) for inp in inputs]
+      fn = lambda params, state, seg=seg: run_segment(scene.config, params, state, seg)
+      jitted, ctime = compile_timed(fn, *cycle[0], donate_argnums=1)
+      times, base = time_interleaved([jitted, idle], cycle=cycle, donated=(1,),
+                                     repeats=repeats, min_seconds=min_seconds)
+      ms, over = summarize(times), summarize(base)
+      seg_results[seg] = dict(stages=list(seg), ms=ms, overhead_ms=over,
+                              net_ms=max(0.0, ms["median"] - over["median"]), compile=ctime)
+    rs = [seg_results[seg] for seg in segs]
+    results[part] = dict(
+        stages=list(names), segments=rs,
+        ms=rs[0]["ms"] if len(rs) == 1 else _sum_summaries([r["ms"] for r in rs]),
+        overhead_ms=_sum_summaries([r["overhead_ms"] for r in rs]),
+        net_ms=sum(r["net_ms"] for r in rs),
+        compile=dict(total_s=sum(r["compile"]["total_s"] for r in rs)))
   return results
+
+
+def _sum_summaries(summaries: Sequence[dict]) -> dict:
+  """Sum of independent timings' summaries, quantile by quantile (an
+  approximation for the spread; exact for the sum of medians reported)."""
+  keys = ("median", "q25", "q75", "min", "max")
+  out = {k: float(sum(s[k] for s in summaries)) for k in keys}
+  out["n"] = min(s["n"] for s in summaries)
+  return out
 
 
 def time_step(scene: Scene, *, repeats: int = 15, single: bool = True,
@@ -466,8 +503,12 @@ def time_step(scene: Scene, *, repeats: int = 15, single: bool = True,
     step_j, step_ct = compile_timed(dropsim.step, config, params, state, static_argnums=0,
                                     donate_argnums=2)
     out["compile"]["step"] = step_ct
+  wall0, cpu0 = time.perf_counter(), time.process_time()
   scan = time_calls(scene.run, cycle=[(params, s) for s in scene.samples], donated=(1,),
                     repeats=repeats, warmup=1, min_seconds=min_seconds)
+  # Cores this process kept busy while timing: below the machine's cores when
+  # others' work competes (or XLA does not use them all).
+  out["scan_cores_used"] = (time.process_time() - cpu0) / (time.perf_counter() - wall0)
   out["scan_ms"] = summarize([t / scene.chunk for t in scan])
   if single:
     out["single_ms"] = summarize(time_calls(

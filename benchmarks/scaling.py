@@ -36,11 +36,12 @@ def measure(size, drops, args):
                               settle_chunks=1, rounds=2)
   r = common.time_step(scene, repeats=args.repeats, single=False, min_seconds=args.seconds)
   out = dict(size=size, drops=drops, cells=size * size, capacity=scene.config.capacity,
-             ms=r["scan_ms"], live=r["live"], compile_s=r["compile"]["rollout"]["total_s"])
+             ms=r["scan_ms"], live=r["live"], compile_s=r["compile"]["rollout"]["total_s"],
+             cores_used=r["scan_cores_used"])
   live = r["live"]
   print(f"  {size:5d}^2 {drops:5d} drops (cap {scene.config.capacity:5d}, live "
         f"{live['min']}-{live['max']}): {common.fmt(r['scan_ms'])} ms/step  "
-        f"(compile {out['compile_s']:.1f} s)", flush=True)
+        f"(compile {out['compile_s']:.1f} s, cores used {out['cores_used']:.2f})", flush=True)
   return out
 
 

@@ -62,7 +62,8 @@ def main(argv=None):
         f"XLA {c['step']['compile_s']:.2f}); {args.chunk}-step rollout "
         f"{c['rollout']['total_s']:.2f} s")
   print(f"step in scan   : {common.fmt(res['scan_ms'])} ms  (median [q25, q75], "
-        f"n={res['scan_ms']['n']} rollouts of {args.chunk})")
+        f"n={res['scan_ms']['n']} rollouts of {args.chunk}; min {res['scan_ms']['min']:.3f}; "
+        f"cores used {res['scan_cores_used']:.2f})")
   print(f"step, one call : {common.fmt(res['single_ms'])} ms  (n={res['single_ms']['n']})")
 
   if args.stages:
