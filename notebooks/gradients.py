@@ -43,6 +43,7 @@ import numpy as np
 
 import dropsim
 from dropsim import media
+from dropsim.stages import assign_drop_shapes, compute_height_map, smooth_and_erode
 
 SMALL = os.environ.get("DROPSIM_NOTEBOOK_SMALL") == "1"
 OUT = pathlib.Path(os.environ.get("DROPSIM_NOTEBOOK_OUT", "dropsim-out/notebooks")) / "gradients"
@@ -121,33 +122,47 @@ def adam(grad_fn, x, learning_rates, steps, decay=1.0):
   return x, history
 
 # %% [markdown]
-# ## A first gradient: a rollout with respect to gravity and masses
+# ## A first gradient: a rollout with respect to gravity and mass
 #
-# Two drops heavier than `m_static` run down the pane for 50 steps. How does the
-# distance they run depend on gravity and on their masses? Masses are in kg
-# (~1e-4), so we differentiate with respect to log-masses: the gradient then reads
-# "per relative change of mass".
+# A drop a little heavier than `m_static` runs down a pane for 50 steps (0.25 s).
+# `path_loss` measures, in cells^2, how far its path lies from a reference path;
+# against its starting point, that is how far it ran. How does that depend on
+# gravity and on the drop's mass? Masses are in kg (~5e-5), so we differentiate
+# with respect to log-quantities: a gradient then reads "per relative change".
+# The same compiled function serves inverse problem 2 below.
 
 # %%
-config = dropsim.SimConfig(height=48, width=32, capacity=8)
-params = dropsim.Params(spawn_rate=0.0)
-pane = dropsim.init(config, params, jax.random.key(1))
-start = jnp.array([[10.0, 3.0], [22.0, 3.0]])
-masses = jnp.array([6e-5, 9e-5])  # kg; m_static is 4.7e-5
+run_config = dropsim.SimConfig(height=48, width=32, capacity=8)
+quiet = dropsim.Params(spawn_rate=0.0)
+start = jnp.array([16.0, 4.0])  # cells
+drop_mass = 1.15 * float(quiet.m_static)  # kg
+pane = dropsim.init(run_config, quiet, jax.random.key(1))
 
 
-def distance_run(gravity, log_mass):
-  state = dropsim.add_drops(config, pane, start, masses * jnp.exp(log_mass))
-  final, _ = dropsim.rollout(config, params.replace(gravity=gravity), state, 50)
-  return jnp.sum(final.particles.pos[:2, 1] - start[:, 1])
+def trajectory(gravity, log_mass):
+  state = dropsim.add_drops(run_config, pane, start[None], drop_mass * jnp.exp(log_mass))
+  _, path = dropsim.rollout(run_config, quiet.replace(gravity=gravity), state, 50,
+                            lambda s: s.particles.pos[0])
+  return path  # (50, 2) cells, after each step
 
 
-d_gravity, d_log_mass = jax.jit(jax.grad(distance_run, argnums=(0, 1)))(
-    params.gravity, jnp.zeros(2))
-print(f"d distance / d gravity = {float(d_gravity):.3f} cells per m/s^2")
-print("d distance / d log mass =", np.asarray(d_log_mass), "cells")
-assert np.isfinite(float(d_gravity)) and float(d_gravity) > 0  # more gravity, further
-assert np.all(np.isfinite(d_log_mass)) and np.all(np.asarray(d_log_mass) > 0)
+def path_loss(log_gravity, log_mass, reference):
+  """Mean squared distance, cells^2, between the drop's path and ``reference``
+  ((50, 2) cells); the path rides along."""
+  path = trajectory(jnp.exp(log_gravity), log_mass)
+  return jnp.mean(jnp.sum((path - reference) ** 2, axis=-1)), path
+
+
+path_loss_and_grad = jax.jit(jax.value_and_grad(path_loss, argnums=(0, 1), has_aux=True))
+true_gravity = 9.81
+no_change = jnp.zeros(1)
+(ran, observed), (d_log_gravity, d_log_mass) = path_loss_and_grad(
+    jnp.log(jnp.float32(true_gravity)), no_change, jnp.broadcast_to(start, (50, 2)))
+print(f"mean squared distance from the start: {float(ran):.1f} cells^2")
+print(f"d / d log gravity = {float(d_log_gravity):.1f} cells^2, "
+      f"d / d log mass = {float(d_log_mass[0]):.1f} cells^2")
+assert np.isfinite(float(d_log_gravity)) and float(d_log_gravity) > 0  # more gravity, further
+assert np.isfinite(float(d_log_mass[0])) and float(d_log_mass[0]) > 0  # heavier, further
 
 # %% [markdown]
 # ## Inverse problem 1: drops from a picture
@@ -158,10 +173,12 @@ assert np.all(np.isfinite(d_log_mass)) and np.all(np.asarray(d_log_mass) > 0)
 # to 1.5 cells, masses off by up to 25%), gradient descent on a pixel loss recovers
 # them.
 #
-# The forward model is the library's own: `add_drops`, one `step` (which gives a
-# resting drop its shape of a few hemispheres, §5.3, and smooths the height map),
-# then `render`. Cells are 0.5 mm here, so a 30 mg drop is ~10 cells across; the
-# masses stay below `m_static`, so the drops rest.
+# The forward model is the library's own: `add_drops`, then the stages of a step
+# that matter for drops at rest (their masses stay below `m_static`): the shape of
+# a few hemispheres (§5.3), the height map (§5.1) and smoothing (§5.2), then
+# `render`. (A whole `dropsim.step` gives the same image here, as the other stages
+# leave resting drops alone; it only takes longer to compile.) Cells are 0.5 mm
+# here, so a 30 mg drop is ~10 cells across.
 #
 # The pixel loss is not convex: stamps are sampled at cell centres, so moving a drop
 # by a fraction of a cell ripples the loss, and a heavier drop a little lower looks
@@ -187,7 +204,8 @@ scene = jnp.asarray(np.clip(scene, 0.0, 1.0), jnp.float32)
 
 def image(log_mass, pos):
   state = dropsim.add_drops(drop_config, dry_pane, pos, jnp.exp(log_mass))
-  state = dropsim.step(drop_config, rest, state)
+  for stage in (assign_drop_shapes, compute_height_map, smooth_and_erode):
+    state = stage(drop_config, rest, state)
   return dropsim.render(drop_config, state, scene)
 
 
@@ -201,19 +219,30 @@ def blur(img, r):
 
 true_pos = jnp.array([[11.0, 12.0], [28.0, 14.0], [18.0, 29.0]])  # cells
 true_mass = jnp.array([3.0e-5, 3.6e-5, 2.6e-5])  # kg
-target = jax.jit(image)(jnp.log(true_mass), true_pos)
 
 
-def pixel_loss(x, sharp):
-  """Mean squared pixel error at blurs 2 and 4, plus ``sharp`` times the unblurred."""
+def pixel_loss(x, sharp, target):
+  """Mean squared pixel error at blurs 2 and 4, plus ``sharp`` times the unblurred
+  one; the rendered image rides along."""
   img = image(*x)
   blurred = sum(jnp.mean((blur(img, r) - blur(target, r)) ** 2) for r in (2, 4))
-  return blurred + sharp * jnp.mean((img - target) ** 2)
+  return blurred + sharp * jnp.mean((img - target) ** 2), img
 
 
-loss_and_grad = jax.jit(jax.value_and_grad(pixel_loss))  # one compile serves both phases
-coarse = lambda x: loss_and_grad(x, 0.0)
-fine = lambda x: loss_and_grad(x, 1.0)
+# One compiled function renders the target and serves both phases of the descent.
+loss_and_grad = jax.jit(jax.value_and_grad(pixel_loss, has_aux=True))
+render_drops = lambda log_mass, pos: loss_and_grad((log_mass, pos), 0.0, target)[0][1]
+(_, target), _ = loss_and_grad((jnp.log(true_mass), true_pos), 0.0, jnp.zeros((40, 40, 3)))
+
+
+def descent_step(sharp):
+  def loss_and_grad_at(x):
+    (loss, _), grads = loss_and_grad(x, sharp, target)
+    return loss, grads
+  return loss_and_grad_at
+
+
+coarse, fine = descent_step(0.0), descent_step(1.0)
 
 rng = np.random.default_rng(2)
 guess = (jnp.log(true_mass) + jnp.asarray(rng.uniform(-0.25, 0.25, 3), jnp.float32),
@@ -241,7 +270,7 @@ show(media.write_png(OUT / "drops_loss.png", plot([coarse_losses + fine_losses[:
                                                    [np.nan] * steps + fine_losses])))
 print("loss per step, log scale: blurred only (blue), then with the sharp image (red)")
 show(media.write_png(OUT / "drops_images.png",
-                     side_by_side([target, image(*guess), image(*found)])))
+                     side_by_side([target, render_drops(*guess), render_drops(*found)])))
 print("target | first guess | recovered")
 
 assert loss_last < 1e-2 * loss_first, (loss_first, loss_last)
@@ -262,33 +291,19 @@ assert pos_error.max() < 0.1 and guess_pos_error.max() > 1.0, (pos_error, guess_
 # price of another model.)
 
 # %%
-run_config = dropsim.SimConfig(height=48, width=32, capacity=8)
-quiet = dropsim.Params(spawn_rate=0.0)
-one_drop = dropsim.add_drops(run_config, dropsim.init(run_config, quiet, jax.random.key(1)),
-                             [[16.0, 4.0]], [1.15 * float(quiet.m_static)])
-
-
-def trajectory(gravity):
-  _, path = dropsim.rollout(run_config, quiet.replace(gravity=gravity), one_drop, 50,
-                            lambda s: s.particles.pos[0])
-  return path  # (50, 2) cells
-
-
-true_gravity = 9.81
-observed = jax.jit(trajectory)(jnp.float32(true_gravity))
-
-
-def path_loss(log_gravity):
-  return jnp.mean(jnp.sum((trajectory(jnp.exp(log_gravity)) - observed) ** 2, axis=-1))
+# `observed` is the path of the first gradient's run, at the true gravity.
+def gravity_loss_and_grad(log_g):
+  (loss, _), (d_log_g, _) = path_loss_and_grad(log_g, no_change, observed)
+  return loss, d_log_g
 
 
 first_guess = 6.0  # m/s^2
 fit_steps = 60 if SMALL else 120
-log_g, fit = adam(jax.jit(jax.value_and_grad(path_loss)), jnp.log(jnp.float32(first_guess)),
-                  0.1, fit_steps, decay=0.97)
+log_g, fit = adam(gravity_loss_and_grad, jnp.log(jnp.float32(first_guess)), 0.1, fit_steps,
+                  decay=0.97)
 gravity_found = float(jnp.exp(log_g))
 gravity_error = abs(gravity_found - true_gravity) / true_gravity
-path_losses = [h[0] for h in fit] + [float(path_loss(log_g))]
+path_losses = [h[0] for h in fit] + [float(gravity_loss_and_grad(log_g)[0])]
 estimates = [float(jnp.exp(h[1])) for h in fit] + [gravity_found]
 print(f"gravity: first guess {first_guess} m/s^2, found {gravity_found:.3f} m/s^2, "
       f"true {true_gravity} m/s^2 (error {gravity_error:.2%})")
