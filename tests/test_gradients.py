@@ -215,7 +215,17 @@ def test_rollout_gradients_finite_and_nonzero_in_rain():
   assert not bool(jnp.all(final.particles.alive))  # dead slots
   for leaf in jax.tree.leaves((j_params, j_aff, j_mass, j_pos)):
     assert bool(jnp.all(jnp.isfinite(leaf)))
-  assert float(j_params.gravity[2]) != 0 and float(j_params.m_static[2]) != 0
+  # The final H depends smoothly on every continuous parameter; the gradient stops
+  # (exact zeros) only at the discrete choices of docs/gradients.md: how many drops
+  # fall (spawn_rate), when residual droplets are left (tau_max, beta), the eps_h
+  # cut-off, and the hard direction choice (direction_temperature).
+  smooth = ("gravity", "rho", "m_static", "dt", "residual_min", "residual_max", "mu",
+            "smoothing", "erosion_rate", "drain_rate", "rain_mass_mean", "rain_mass_std")
+  stopped = ("spawn_rate", "tau_max", "beta", "eps_h", "direction_temperature")
+  for name in smooth:
+    assert float(getattr(j_params, name)[2]) != 0, name
+  for name in stopped:
+    assert float(jnp.max(jnp.abs(getattr(j_params, name)))) == 0, name
   assert bool(jnp.all(j_mass[2] != 0))  # every initial mass shapes the final H
   # Hard mode: the direction choice is an argmax, so nothing reaches the affinity map.
   assert float(jnp.max(jnp.abs(j_aff))) == 0
