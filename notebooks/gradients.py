@@ -82,7 +82,7 @@ def plot(curves, log=True, rows=180, cols=360):
       img[to_row(k), m:cols - m] = 220
   img[[m, rows - m - 1], m:cols - m] = 0
   img[m:rows - m, [m, cols - m - 1]] = 0
-  for y, colour in zip(ys, COLOURS):
+  for y, colour in reversed(list(zip(ys, COLOURS))):  # the first curve on top
     t = np.linspace(0.0, length - 1.0, 8 * cols)  # dense samples along x, in steps
     v = np.interp(t, np.arange(len(y)), y, right=np.nan)
     v[np.isnan(np.interp(t, np.arange(len(y)), np.isnan(y).astype(float)) > 0)] = np.nan
