@@ -2,7 +2,8 @@
 
 An ensemble is an ordinary :class:`~dropsim.types.State` whose every array has an
 extra leading **batch axis** of size B (one pane per row: its own key, drops and
-grids), advanced by ``vmap``-ped :func:`dropsim.rollout`. The parameters may be
+grids), advanced by ``vmap``-ped :func:`dropsim.rollout` (or, often faster on CPUs,
+``lax.map``-ped: ``method="map"``). The parameters may be
 shared by all members (plain :class:`~dropsim.types.Params`, scalar fields) or
 differ per member (every field of shape (B,), see :func:`stack_params`); a mix is
 allowed, field by field.
@@ -128,12 +129,30 @@ def init_ensemble(config: SimConfig, params: Params, keys: Array) -> State:
   return jax.vmap(init, in_axes=(None, 0, 0))(config, params, keys)
 
 
-def ensemble_rollout(config: SimConfig, params: Params, states: State, num_steps: int,
-                     observe: Callable[[State], Any] | None = None) -> tuple[State, Any]:
-  """Runs every member ``num_steps`` steps: ``vmap(dropsim.rollout)``.
+METHODS = ("vmap", "map")
 
-  Member b equals ``dropsim.rollout(config, params_b, states_b, num_steps, observe)``.
-  Pure and jit-friendly: ``jax.jit(ensemble_rollout, static_argnums=(0, 3, 4))``.
+
+def _members_rollout(config, num_steps, observe, method, batch_chunk):
+  """(params, states) -> rollout of every member, by ``method``."""
+  one = lambda p, s: rollout(config, p, s, num_steps, observe)
+  if method == "vmap":
+    return jax.vmap(one)
+  if method == "map":
+    return lambda params, states: jax.lax.map(lambda ps: one(*ps), (params, states),
+                                              batch_size=batch_chunk)
+  raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+
+
+def ensemble_rollout(config: SimConfig, params: Params, states: State, num_steps: int,
+                     observe: Callable[[State], Any] | None = None, *,
+                     method: str = "vmap", batch_chunk: int | None = None
+                     ) -> tuple[State, Any]:
+  """Runs every member ``num_steps`` steps.
+
+  Member b equals ``dropsim.rollout(config, params_b, states_b, num_steps, observe)``
+  (to float32 rounding). Pure and jit-friendly:
+  ``jax.jit(ensemble_rollout, static_argnums=(0, 3, 4), static_argnames=("method",
+  "batch_chunk"))``.
 
   Args:
     config: static configuration.
@@ -141,6 +160,13 @@ def ensemble_rollout(config: SimConfig, params: Params, states: State, num_steps
     states: an ensemble State (leading axis B), e.g. from :func:`init_ensemble`.
     num_steps: static int.
     observe: ``observe(state)`` of one member after each step, or None.
+    method: ``"vmap"`` (default): one batched program for all members, the choice
+      for wide devices (GPUs). Under ``vmap`` a ``lax.cond`` of the step runs both
+      branches and a ``while_loop`` runs until every member is done, so on CPUs
+      ``"map"`` (``lax.map``: the members one after another, each with the
+      unbatched step) is often faster; see benchmarks/README.md.
+    batch_chunk: with ``"map"``, members vmapped together per iteration
+      (``lax.map``'s ``batch_size``); None: one at a time.
 
   Returns:
     (final states, observations): the observations have shape (B, num_steps, ...)
@@ -148,7 +174,7 @@ def ensemble_rollout(config: SimConfig, params: Params, states: State, num_steps
   """
   batch = batch_size(states)
   params = broadcast_params(params, batch)
-  return jax.vmap(lambda p, s: rollout(config, p, s, num_steps, observe))(params, states)
+  return _members_rollout(config, num_steps, observe, method, batch_chunk)(params, states)
 
 
 # Devices ---------------------------------------------------------------------------
@@ -224,11 +250,10 @@ def sharded_init(config: SimConfig, params: Params, keys: Array, mesh: Mesh | No
 
 
 @functools.lru_cache(maxsize=64)
-def _sharded_rollout_fn(config: SimConfig, num_steps: int, observe, mesh: Mesh, axis: str):
+def _sharded_rollout_fn(config: SimConfig, num_steps: int, observe, mesh: Mesh, axis: str,
+                        method: str, batch_chunk: int | None):
   spec = PartitionSpec(axis)
-
-  def local(params, states):  # this device's B / n members
-    return jax.vmap(lambda p, s: rollout(config, p, s, num_steps, observe))(params, states)
+  local = _members_rollout(config, num_steps, observe, method, batch_chunk)  # B / n members
 
   sharding = NamedSharding(mesh, spec)
   # Members are independent, so each device runs its own and nothing crosses devices.
@@ -238,17 +263,18 @@ def _sharded_rollout_fn(config: SimConfig, num_steps: int, observe, mesh: Mesh, 
 
 def sharded_rollout(config: SimConfig, params: Params, states: State, num_steps: int,
                     observe: Callable[[State], Any] | None = None,
-                    mesh: Mesh | None = None, axis: str = BATCH) -> tuple[State, Any]:
+                    mesh: Mesh | None = None, axis: str = BATCH, *, method: str = "vmap",
+                    batch_chunk: int | None = None) -> tuple[State, Any]:
   """:func:`ensemble_rollout` over the devices of ``mesh``, split along the batch.
 
   Each of the n devices of mesh axis ``axis`` runs B / n members
-  (``jax.shard_map`` of the vmapped rollout, jitted with ``NamedSharding`` in and
-  out shardings). Inputs not yet laid out that way are moved there first
+  (``jax.shard_map`` of the ensemble rollout of those members, by ``method`` as in
+  :func:`ensemble_rollout`, jitted with ``NamedSharding`` in and out shardings). Inputs not yet laid out that way are moved there first
   (:func:`shard_ensemble`); outputs stay sharded: final states (B, ...) and
   observations (B, num_steps, ...), each split along the batch over the devices.
   Results equal :func:`ensemble_rollout`'s. The jitted function is cached per
-  (config, num_steps, observe, mesh, axis); pass the same ``observe`` object to
-  reuse it.
+  (config, num_steps, observe, mesh, axis, method, batch_chunk); pass the same
+  ``observe`` object to reuse it.
 
   On several hosts, call ``jax.distributed.initialize()`` first in every process
   and build ``states`` with :func:`sharded_init`.
@@ -260,4 +286,7 @@ def sharded_rollout(config: SimConfig, params: Params, states: State, num_steps:
   _check_divisible(batch, mesh, axis)
   params = shard_ensemble(broadcast_params(params, batch), mesh, axis)
   states = shard_ensemble(states, mesh, axis)
-  return _sharded_rollout_fn(config, num_steps, observe, mesh, axis)(params, states)
+  if method not in METHODS:
+    raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+  return _sharded_rollout_fn(config, num_steps, observe, mesh, axis, method,
+                             batch_chunk)(params, states)

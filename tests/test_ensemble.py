@@ -1,9 +1,11 @@
 """Ensembles: vmapped init and rollout equal single runs; sharded over 4 CPU devices
-they equal the unsharded ensemble and are laid out over all 4.
+the ensemble rollout (method "vmap" and "map") equals the same single runs and is
+laid out over all 4 devices.
 
 The device count of XLA's CPU client is fixed when jax starts, so the 4-device check
-runs in a subprocess with ``jax_num_cpu_devices = 4``; it gets the unsharded
-results, computed here, through a file.
+runs in a subprocess with ``jax_num_cpu_devices = 4``. It is started as soon as the
+single-run reference exists (saved to a file) and runs while the in-process tests
+compile, so the slowest part, compiling, overlaps.
 """
 
 import os
@@ -53,12 +55,92 @@ def member(tree, b):
   return jax.tree.map(lambda x: x[b], tree)
 
 
+def assert_close_to_reference(final, live, ref_final, ref_live):
+  """Floats to the last bits (batched and single programs are vectorised
+  differently); discrete leaves (ids, alive, counts, live) exactly."""
+  chex.assert_trees_all_close(final, ref_final, rtol=RTOL, atol=ATOL)
+  for x, y in zip(jax.tree.leaves(final), jax.tree.leaves(ref_final)):
+    if not jnp.issubdtype(x.dtype, jnp.floating):
+      np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+  chex.assert_trees_all_equal(live, ref_live)
+
+
+SUBPROCESS = textwrap.dedent("""
+  import sys
+  import jax
+  jax.config.update("jax_num_cpu_devices", 4)   # before any other use of jax
+  jax.config.update("jax_numpy_dtype_promotion", "strict")
+  import chex, numpy as np, pytest
+  import dropsim
+  sys.path.insert(0, {tests!r})
+  import test_ensemble as T
+
+  assert jax.device_count() == 4, jax.devices()
+  expected = np.load({path!r})
+  s0 = T.initial_states()
+  final, live = dropsim.sharded_rollout(T.CONFIG, T.PARAMS, s0, T.STEPS, dropsim.live_count)
+
+  # Laid out over the 4 devices, B / 4 members each, for states and observations.
+  leaves = jax.tree.leaves((final, live))
+  for x in leaves:
+    assert len(x.sharding.device_set) == 4, x.sharding
+    shards = x.addressable_shards
+    assert len({{s.device for s in shards}}) == 4
+    assert all(s.data.shape == (T.B // 4,) + x.shape[1:] for s in shards), x.shape
+  assert final.height.sharding.spec == jax.sharding.PartitionSpec("batch")
+
+  # Equal to the single runs, as the unsharded ensemble is (test_ensemble_rollout_*).
+  assert len(leaves) == len(expected.files)
+  ref = jax.tree.unflatten(jax.tree.structure((final, live)),
+                           [expected[f"a{{i}}"] for i in range(len(leaves))])
+  T.assert_close_to_reference(final, live, *ref)
+
+  # method="map" (members one after another on each device) gives the same runs;
+  # on a mesh of 2 of the devices, so that each runs 2 members.
+  mesh2 = dropsim.ensemble_mesh(jax.devices()[:2])
+  final_m, live_m = dropsim.sharded_rollout(T.CONFIG, T.PARAMS, s0, T.STEPS,
+                                            dropsim.live_count, mesh=mesh2, method="map")
+  assert len(final_m.height.sharding.device_set) == 2
+  assert all(s.data.shape[0] == 2 for s in final_m.height.addressable_shards)
+  T.assert_close_to_reference(final_m, live_m, *ref)
+
+  # sharded_init builds the same panes, already laid out.
+  s1 = dropsim.sharded_init(T.CONFIG, T.PARAMS, T.KEYS)
+  chex.assert_trees_all_equal(s1, dropsim.init_ensemble(T.CONFIG, T.PARAMS, T.KEYS))
+  assert len(s1.height.sharding.device_set) == 4
+
+  # A batch that does not split over the devices says so, with both numbers.
+  with pytest.raises(ValueError, match="6 panes.*4 devices"):
+    dropsim.sharded_init(T.CONFIG, dropsim.Params(), jax.random.split(jax.random.key(0), 6))
+  with pytest.raises(ValueError, match="6 panes.*4 devices"):
+    six = dropsim.init_ensemble(T.CONFIG, dropsim.Params(), jax.random.split(jax.random.key(0), 6))
+    dropsim.sharded_rollout(T.CONFIG, dropsim.Params(), six, 1)
+  print("SHARDED-OK")
+""")
+
+
 @pytest.fixture(scope="module")
-def unsharded():
+def reference(tmp_path_factory):
+  """Initial ensemble, the single runs stacked over members, and the 4-device
+  subprocess, started on them."""
   s0 = initial_states()
-  run = jax.jit(dropsim.ensemble_rollout, static_argnums=(0, 3, 4))
-  final, live = run(CONFIG, PARAMS, s0, STEPS, dropsim.live_count)
-  return s0, final, live
+  run = jax.jit(dropsim.rollout, static_argnums=(0, 3, 4))
+  runs = [run(CONFIG, member_params(b), member(s0, b), STEPS, dropsim.live_count)
+          for b in range(B)]
+  final, live = jax.tree.map(lambda *xs: jnp.stack(xs), *runs)
+  path = str(tmp_path_factory.mktemp("ensemble") / "single_runs.npz")
+  np.savez(path, **{f"a{i}": np.asarray(x)
+                    for i, x in enumerate(jax.tree.leaves((final, live)))})
+  script = SUBPROCESS.format(tests=os.path.dirname(os.path.abspath(__file__)), path=path)
+  env = dict(os.environ)
+  env.pop("XLA_FLAGS", None)
+  env["JAX_PLATFORMS"] = "cpu"
+  proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE,
+                          stderr=subprocess.PIPE, text=True, env=env)
+  yield s0, final, live, proc
+  if proc.poll() is None:
+    proc.kill()
+    proc.communicate()
 
 
 def test_init_ensemble_equals_single_inits():
@@ -74,17 +156,14 @@ def test_init_ensemble_equals_single_inits():
   assert not np.array_equal(states.affinity[0], states.affinity[1])
 
 
-def test_ensemble_rollout_equals_single_rollouts(unsharded):
-  s0, final, live = unsharded
+def test_ensemble_rollout_equals_single_rollouts(reference):
+  # (method="map" is checked on 4 devices, in the subprocess, to share its compiles.)
+  s0, ref_final, ref_live, _ = reference
+  run = jax.jit(dropsim.ensemble_rollout, static_argnums=(0, 3, 4))
+  final, live = run(CONFIG, PARAMS, s0, STEPS, dropsim.live_count)
   assert live.shape == (B, STEPS)
-  run = jax.jit(dropsim.rollout, static_argnums=(0, 3, 4))
-  for b in range(B):
-    ref, ref_live = run(CONFIG, member_params(b), member(s0, b), STEPS, dropsim.live_count)
-    # Batched and single programs may round differently in the last bit (XLA
-    # vectorises them differently); discrete fields (ids, alive, counts) match exactly.
-    chex.assert_trees_all_close(member(final, b), ref, rtol=RTOL, atol=ATOL)
-    chex.assert_trees_all_equal(live[b], ref_live)
-  # The members really differ (different keys, drops and rain).
+  assert_close_to_reference(final, live, ref_final, ref_live)
+  # The members really differ (different keys, drops and rain), and things happen.
   assert len({int(n) for n in live[:, -1]}) > 1
   assert int(final.stats.merges.sum()) + float(final.ledger.left.sum()) > 0
 
@@ -106,68 +185,19 @@ def test_clear_errors():
   with pytest.raises(ValueError, match="leading batch axis"):
     dropsim.ensemble_rollout(CONFIG, dropsim.Params(),
                              dropsim.init(CONFIG, dropsim.Params(), KEYS[0]), 1)
+  with pytest.raises(ValueError, match="method must be one of"):
+    dropsim.ensemble_rollout(CONFIG, PARAMS, initial_states(), 1, method="pmap")
   mesh = dropsim.ensemble_mesh()
   with pytest.raises(ValueError, match="mesh has axes"):
     dropsim.shard_ensemble(jnp.zeros((2, 3)), mesh, axis="members")
 
 
-SUBPROCESS = textwrap.dedent("""
-  import sys
-  import jax
-  jax.config.update("jax_num_cpu_devices", 4)   # before any other use of jax
-  jax.config.update("jax_numpy_dtype_promotion", "strict")
-  import chex, numpy as np, pytest
-  import dropsim
-  sys.path.insert(0, {tests!r})
-  import test_ensemble as T
-
-  assert jax.device_count() == 4, jax.devices()
-  expected = np.load({path!r})
-  s0 = T.initial_states()
-  final, live = dropsim.sharded_rollout(T.CONFIG, T.PARAMS, s0, T.STEPS, dropsim.live_count)
-
-  # Equal to the unsharded ensemble rollout: discrete leaves exactly, floats to
-  # the last bits (each device runs a batch of B / 4, vectorised differently).
-  leaves = jax.tree.leaves((final, live))
-  assert len(leaves) == len(expected.files)
-  for i, x in enumerate(leaves):
-    x, want = np.asarray(x), expected[f"a{{i}}"]
-    assert x.shape == want.shape and x.dtype == want.dtype, (i, x.shape, want.shape)
-    if np.issubdtype(x.dtype, np.floating):
-      np.testing.assert_allclose(x, want, rtol=T.RTOL, atol=T.ATOL, err_msg=f"leaf {{i}}")
-    else:
-      np.testing.assert_array_equal(x, want, err_msg=f"leaf {{i}}")
-
-  # Laid out over the 4 devices, B / 4 members each, for states and observations.
-  for x in leaves:
-    assert len(x.sharding.device_set) == 4, x.sharding
-    shards = x.addressable_shards
-    assert len({{s.device for s in shards}}) == 4
-    assert all(s.data.shape == (T.B // 4,) + x.shape[1:] for s in shards), x.shape
-  assert final.height.sharding.spec == jax.sharding.PartitionSpec("batch")
-
-  # sharded_init builds the same panes, already laid out.
-  s1 = dropsim.sharded_init(T.CONFIG, T.PARAMS, T.KEYS)
-  chex.assert_trees_all_equal(s1, dropsim.init_ensemble(T.CONFIG, T.PARAMS, T.KEYS))
-  assert len(s1.height.sharding.device_set) == 4
-
-  # A batch that does not split over the devices says so, with both numbers.
-  with pytest.raises(ValueError, match="6 panes.*4 devices"):
-    dropsim.sharded_init(T.CONFIG, dropsim.Params(), jax.random.split(jax.random.key(0), 6))
-  print("SHARDED-OK")
-""")
-
-
-def test_sharded_rollout_on_4_devices_equals_unsharded(unsharded, tmp_path):
-  _, final, live = unsharded
-  path = str(tmp_path / "unsharded.npz")
-  np.savez(path, **{f"a{i}": np.asarray(x)
-                    for i, x in enumerate(jax.tree.leaves((final, live)))})
-  script = SUBPROCESS.format(tests=os.path.dirname(os.path.abspath(__file__)), path=path)
-  env = dict(os.environ)
-  env.pop("XLA_FLAGS", None)
-  env["JAX_PLATFORMS"] = "cpu"
-  proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
-                        env=env, timeout=300)
-  assert proc.returncode == 0 and "SHARDED-OK" in proc.stdout, (
-      f"subprocess failed (rc {proc.returncode}):\n{proc.stdout}\n{proc.stderr[-4000:]}")
+def test_sharded_rollout_on_4_devices_equals_single_runs(reference):
+  proc = reference[3]
+  try:
+    out, err = proc.communicate(timeout=300)
+  except subprocess.TimeoutExpired:
+    proc.kill()
+    out, err = proc.communicate()
+  assert proc.returncode == 0 and "SHARDED-OK" in out, (
+      f"subprocess failed (rc {proc.returncode}):\n{out}\n{err[-4000:]}")
