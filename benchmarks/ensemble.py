@@ -2,6 +2,7 @@
 
     python benchmarks/ensemble.py --json benchmarks/results/ensemble.json
     python benchmarks/ensemble.py --devices 2      # sharded over 2 forced CPU devices
+    python benchmarks/ensemble.py --methods map    # lax.map only
     python benchmarks/ensemble.py --quick          # smoke test
 
 For each batch size B (default 1, 4, 16, 64) a fresh subprocess builds B panes of
@@ -9,7 +10,8 @@ For each batch size B (default 1, 4, 16, 64) a fresh subprocess builds B panes o
 drops and its own Params (rain rate and merge speed-up spread over the members),
 settles them, and times a jitted ``dropsim.ensemble_rollout`` of ``--chunk`` steps
 (``dropsim.sharded_rollout`` over the devices with ``--devices N``, N forced CPU
-devices). Reported: pane-steps per second (B x chunk / median rollout time), ms per
+devices), for each of ``--methods`` (``vmap``: one batched program; ``map``:
+``lax.map``, the members one after another). Reported: pane-steps per second (B x chunk / median rollout time), ms per
 step of the whole ensemble, compile time, the ensemble state's size and the
 subprocess's peak resident memory (``ru_maxrss``: jax runtime and XLA compiler
 included, so it is mostly compile memory at small B; the peak after compiling and
@@ -72,13 +74,13 @@ def worker(args) -> dict:
     states = dropsim.shard_ensemble(states, mesh)
     params = dropsim.shard_ensemble(dropsim.broadcast_params(params, b), mesh)
     run = lambda params, states: dropsim.sharded_rollout(config, params, states, args.chunk,
-                                                         mesh=mesh)[0]
+                                                         mesh=mesh, method=args.method)[0]
     t0 = time.perf_counter()
     jax.block_until_ready(run(params, states))
     ctime = dict(total_s=time.perf_counter() - t0, note="first call: compile + one rollout")
   else:
     roll = lambda params, states: dropsim.ensemble_rollout(config, params, states,
-                                                           args.chunk)[0]
+                                                           args.chunk, method=args.method)[0]
     run, ctime = common.compile_timed(roll, params, states, donate_argnums=1)
   rss_compiled = peak_rss_mib()
   for _ in range(args.settle):
@@ -91,7 +93,7 @@ def worker(args) -> dict:
   ms = common.summarize(times)
   state_mib = sum(x.nbytes for x in jax.tree.leaves(states)) / 2**20
   mem_stats = jax.devices()[0].memory_stats()
-  return dict(batch=b, size=args.size, drops=args.drops, capacity=config.capacity,
+  return dict(batch=b, method=args.method, size=args.size, drops=args.drops, capacity=config.capacity,
               chunk=args.chunk, devices=jax.device_count(), rollout_ms=ms,
               ensemble_step_ms=ms["median"] / args.chunk,
               pane_steps_per_s=b * args.chunk / (ms["median"] / 1e3),
@@ -116,6 +118,10 @@ def main(argv=None):
   ap.add_argument("--seconds", type=float, default=3.0)
   ap.add_argument("--devices", type=int, default=1,
                   help="force this many CPU devices and shard the batch over them")
+  ap.add_argument("--methods", nargs="+", default=["vmap", "map"], choices=["vmap", "map"],
+                  help="ensemble_rollout methods to time (vmap: one batched program; "
+                       "map: lax.map, members one after another)")
+  ap.add_argument("--method", default="vmap", help=argparse.SUPPRESS)
   ap.add_argument("--seed", type=int, default=0)
   ap.add_argument("--quick", action="store_true")
   ap.add_argument("--json", default=None)
@@ -133,37 +139,38 @@ def main(argv=None):
   results = []
   print(f"{args.size}^2 panes, {args.drops} drops each, {args.chunk}-step rollouts, "
         f"{args.devices} device(s):")
-  for b in args.batches:
-    if b % args.devices:
-      print(f"  B={b}: skipped, not a multiple of {args.devices} devices")
-      continue
-    cmd = [sys.executable, os.path.abspath(__file__), "--worker", "--batch", str(b),
-           "--size", str(args.size), "--drops", str(args.drops), "--chunk", str(args.chunk),
-           "--settle", str(args.settle), "--repeats", str(args.repeats),
-           "--seconds", str(args.seconds), "--devices", str(args.devices),
-           "--seed", str(args.seed)]
-    env = dict(os.environ)
-    env.pop("XLA_FLAGS", None)
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
-    line = [l for l in proc.stdout.splitlines() if l.startswith("RESULT ")]
-    if proc.returncode or not line:
-      raise SystemExit(f"worker B={b} failed:\n{proc.stdout}\n{proc.stderr[-3000:]}")
-    r = json.loads(line[0][len("RESULT "):])
-    results.append(r)
-    print(f"  B={b:3d}: {r['pane_steps_per_s']:9.1f} pane-steps/s "
-          f"[{r['pane_steps_per_s_iqr'][0]:.1f}, {r['pane_steps_per_s_iqr'][1]:.1f}], "
-          f"ensemble step {r['ensemble_step_ms']:.2f} ms, compile "
-          f"{r['compile']['total_s']:.1f} s, state {r['state_mib']:.1f} MiB, peak RSS "
-          f"{r['peak_rss_mib']:.0f} MiB (jax started {r['baseline_rss_mib']:.0f}, compiled "
-          f"{r['rss_after_compile_mib']:.0f}, end {r['rss_end_mib']:.0f})",
-          flush=True)
+  for method in args.methods:
+    for b in args.batches:
+      if b % args.devices:
+        print(f"  B={b}: skipped, not a multiple of {args.devices} devices")
+        continue
+      cmd = [sys.executable, os.path.abspath(__file__), "--worker", "--batch", str(b),
+             "--method", method, "--size", str(args.size), "--drops", str(args.drops),
+             "--chunk", str(args.chunk), "--settle", str(args.settle),
+             "--repeats", str(args.repeats), "--seconds", str(args.seconds),
+             "--devices", str(args.devices), "--seed", str(args.seed)]
+      env = dict(os.environ)
+      env.pop("XLA_FLAGS", None)
+      proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
+      line = [l for l in proc.stdout.splitlines() if l.startswith("RESULT ")]
+      if proc.returncode or not line:
+        raise SystemExit(f"worker B={b} failed:\n{proc.stdout}\n{proc.stderr[-3000:]}")
+      r = json.loads(line[0][len("RESULT "):])
+      results.append(r)
+      print(f"  {method:4s} B={b:3d}: {r['pane_steps_per_s']:9.1f} pane-steps/s "
+            f"[{r['pane_steps_per_s_iqr'][0]:.1f}, {r['pane_steps_per_s_iqr'][1]:.1f}], "
+            f"ensemble step {r['ensemble_step_ms']:.2f} ms, compile "
+            f"{r['compile']['total_s']:.1f} s, state {r['state_mib']:.1f} MiB, peak RSS "
+            f"{r['peak_rss_mib']:.0f} MiB (jax started {r['baseline_rss_mib']:.0f}, compiled "
+            f"{r['rss_after_compile_mib']:.0f}, end {r['rss_end_mib']:.0f})",
+            flush=True)
 
-  print("\n| B | pane-steps/s (median [IQR]) | ms per ensemble step | compile s | "
+  print("\n| method | B | pane-steps/s (median [IQR]) | ms per ensemble step | compile s | "
         "state MiB | peak RSS MiB (after compile) |")
-  print("|---|---|---|---|---|---|")
+  print("|---|---|---|---|---|---|---|")
   for r in results:
     lo, hi = r["pane_steps_per_s_iqr"]
-    print(f"| {r['batch']} | {r['pane_steps_per_s']:.0f} [{lo:.0f}-{hi:.0f}] | "
+    print(f"| {r['method']} | {r['batch']} | {r['pane_steps_per_s']:.0f} [{lo:.0f}-{hi:.0f}] | "
           f"{r['ensemble_step_ms']:.2f} | {r['compile']['total_s']:.1f} | "
           f"{r['state_mib']:.1f} | {r['peak_rss_mib']:.0f} ({r['rss_after_compile_mib']:.0f}) |")
   common.write_json(args.json, dict(benchmark="ensemble", results=results,
