@@ -53,6 +53,7 @@ def region_cells(pos: jax.Array, radius: jax.Array) -> tuple[jax.Array, jax.Arra
 
 
 def _sum_regions(grid: jax.Array, xs: jax.Array, ys: jax.Array) -> jax.Array:
+  grid = jnp.asarray(grid)  # maps set by hand may be NumPy arrays
   h, w = grid.shape
   inside = (xs >= 0) & (xs < w) & (ys >= 0) & (ys < h)
   flat = jnp.where(inside, ys * w + xs, h * w)
