@@ -13,7 +13,6 @@ while it rests; a moving drop is one hemisphere (n_hemispheres = 0).
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 
 from dropsim import _util
