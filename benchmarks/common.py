@@ -43,6 +43,8 @@ PART_B = ("external_force", "direction_of_movement", "residual_droplets",
           "drop_shapes", "merging")
 OTHER = ("rain", "leave_pane")
 
+_LOAD_AT_START = list(os.getloadavg())  # when the script imported this module
+
 
 # Machine -------------------------------------------------------------------------
 
@@ -84,7 +86,7 @@ def machine_info() -> dict[str, Any]:
       python=platform.python_version(), backend=jax.default_backend(),
       device_kind=dev.device_kind, device_count=jax.device_count(),
       cpu_model=cpu_model(), cores=cores, platform=platform.platform(),
-      load_average=list(os.getloadavg()),
+      load_average=list(os.getloadavg()),  # 1, 5, 15 min, when this is called
       xla_flags=os.environ.get("XLA_FLAGS", ""), code=code_version(),
       time=time.strftime("%Y-%m-%d %H:%M:%S %Z"))
 
@@ -94,6 +96,7 @@ def write_json(path: str | None, payload: dict[str, Any]) -> None:
     return
   payload = dict(payload)
   payload.setdefault("machine", machine_info())
+  payload["machine"]["load_average_start"] = _LOAD_AT_START
   payload["machine"]["load_average_end"] = list(os.getloadavg())
   payload.setdefault("command", " ".join([os.path.basename(sys.executable)] + sys.argv))
   os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
