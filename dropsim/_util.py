@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
 
@@ -15,8 +17,56 @@ AFFINITY = 100  # used once, by init
 
 
 def stage_key(key: jax.Array, step: jax.Array, stream: int) -> jax.Array:
-  """The key of one random stage at one step: fold_in(fold_in(key, step), stream)."""
-  return jax.random.fold_in(jax.random.fold_in(key, step), stream)
+  """The key of one random stage at one step: fold_in(fold_in(key, step), stream).
+
+  Bit for bit ``jax.random.fold_in`` twice (tests/test_stages.py checks it), computed
+  by ``fold_in`` below.
+  """
+  return fold_in(fold_in(key, step), stream)
+
+
+# Threefry-2x32, unrolled. jax lowers its threefry primitive on CPU to a rolled
+# 5-iteration while loop (to keep compile times short), and each loop costs ~0.1 ms
+# per call on these CPUs: with 4 random stages that was ~10% of a step. Written out
+# in jnp ops, XLA fuses the 20 rounds into the consumer. Same algorithm and
+# constants as jax._src.random.threefry2x32 (Salmon et al. 2011).
+_ROTATIONS = ((13, 15, 26, 6), (17, 29, 16, 24))
+
+
+def _rotl(x: jax.Array, d: int) -> jax.Array:
+  return (x << jnp.uint32(d)) | (x >> jnp.uint32(32 - d))
+
+
+def threefry2x32(k1: jax.Array, k2: jax.Array, x1: jax.Array, x2: jax.Array):
+  """The Threefry-2x32 block cipher (20 rounds) on uint32 words, elementwise.
+
+  Equals jax's ``threefry2x32_p`` bit for bit; broadcasts like jnp arithmetic.
+  """
+  ks = (k1, k2, k1 ^ k2 ^ jnp.uint32(0x1BD11BDA))
+  x1, x2 = x1 + ks[0], x2 + ks[1]
+  for i in range(5):
+    for r in _ROTATIONS[i % 2]:
+      x1 = x1 + x2
+      x2 = _rotl(x2, r) ^ x1
+    x1 = x1 + ks[(i + 1) % 3]
+    x2 = x2 + ks[(i + 2) % 3] + jnp.uint32(i + 1)
+  return x1, x2
+
+
+def _is_raw_threefry(key: jax.Array) -> bool:
+  return key.dtype == jnp.uint32 and key.shape[-1:] == (2,)
+
+
+def fold_in(key: jax.Array, data) -> jax.Array:
+  """``jax.random.fold_in`` for raw threefry key data (..., 2) uint32, unrolled.
+
+  Other keys (typed, or another PRNG implementation) go to ``jax.random.fold_in``.
+  """
+  if not _is_raw_threefry(key):
+    return jax.random.fold_in(key, data)
+  data = jnp.asarray(data).astype(jnp.uint32)
+  b1, b2 = threefry2x32(key[..., 0], key[..., 1], jnp.zeros_like(data), data)
+  return jnp.stack([b1, b2], axis=-1)
 
 
 def safe_sqrt(x: jax.Array) -> jax.Array:
@@ -58,13 +108,21 @@ def allocate_slots(alive: jax.Array, want: jax.Array) -> tuple[jax.Array, jax.Ar
 
 
 def random_words(key: jax.Array, shape: tuple[int, ...]) -> jax.Array:
-  """One call to the PRNG: uint32 words of ``shape``.
+  """One call to the PRNG: uint32 words of ``shape``, ``jax.random.bits(key, shape)``.
 
   Each random stage draws all it needs in one call and converts the words itself
-  (``unit_float``, ``small_ints``): on CPU every threefry call costs a loop, so one
-  call per stage instead of one per quantity saves a large part of a step.
+  (``unit_float``, ``small_ints``). Raw threefry keys take the unrolled
+  ``threefry2x32`` (bit for bit jax's partitionable threefry: counter i -> the
+  words of threefry(key, (0, i)) xor-ed); other keys go to ``jax.random.bits``.
   """
-  return jax.random.bits(key, shape, jnp.uint32)
+  if not _is_raw_threefry(key) or key.ndim != 1:
+    return jax.random.bits(key, shape, jnp.uint32)
+  size = math.prod(shape)
+  if size >= 2**32:
+    raise ValueError(f"random_words: {size} words is more than one counter word holds")
+  counts = jax.lax.iota(jnp.uint32, size).reshape(shape)
+  b1, b2 = threefry2x32(key[0], key[1], jnp.zeros_like(counts), counts)
+  return b1 ^ b2
 
 
 def unit_float(words: jax.Array) -> jax.Array:
