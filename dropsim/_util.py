@@ -122,7 +122,20 @@ def random_words(key: jax.Array, shape: tuple[int, ...]) -> jax.Array:
     raise ValueError(f"random_words: {size} words is more than one counter word holds")
   counts = jax.lax.iota(jnp.uint32, size).reshape(shape)
   b1, b2 = threefry2x32(key[0], key[1], jnp.zeros_like(counts), counts)
-  return b1 ^ b2
+  return computed_once(b1 ^ b2)
+
+
+def computed_once(x: jax.Array) -> jax.Array:
+  """``x``, unchanged, but computed into a buffer of its own by XLA.
+
+  XLA:CPU fuses cheap elementwise producers into every consumer, recomputing them
+  per output element: the 20 threefry rounds behind a word were evaluated once per
+  digit and per term of a cumsum in ``assign_drop_shapes`` (0.47 ms against 0.06 ms
+  for that stage alone). A reduction is never fused into its consumers, so this
+  max over (x, 0), the identity for unsigned words, is computed once and read.
+  (``lax.optimization_barrier`` does not survive to XLA:CPU's fusion pass.)
+  """
+  return jnp.max(jnp.stack([x, jnp.zeros_like(x)]), axis=0)
 
 
 def unit_float(words: jax.Array) -> jax.Array:

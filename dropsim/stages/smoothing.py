@@ -44,7 +44,14 @@ def smooth(params: Params, height: jax.Array) -> jax.Array:
 def boundary_cells(height: jax.Array) -> jax.Array:
   """(H, W) bool: wet cells with at least one dry 4-neighbour (outside is dry)."""
   dry = jnp.pad(height <= 0, 1, constant_values=True)
-  any_dry = dry[:-2, 1:-1] | dry[2:, 1:-1] | dry[1:-1, :-2] | dry[1:-1, 2:]
+  # Left and right neighbours through a 1x3 max ``reduce_window`` (it also sees the
+  # cell itself, which is wet wherever the result counts). It is a kernel of its own
+  # that XLA:CPU does not fuse, so ``height`` (the smoothed map, in a step) is
+  # materialised once; with four shifted slices XLA recomputed the 3x3 average inside
+  # every neighbour test: 1.15 -> 0.52 ms at 500^2, 4.0 -> 1.5 ms at 1000^2.
+  side = jax.lax.reduce_window(dry[1:-1].astype(jnp.int8), jnp.int8(0), jax.lax.max,
+                               (1, 3), (1, 1), "VALID") > 0
+  any_dry = side | dry[:-2, 1:-1] | dry[2:, 1:-1]
   return (height > 0) & any_dry
 
 
