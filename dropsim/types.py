@@ -140,11 +140,6 @@ class SimConfig:
     n = self.big_windows or max(1, self.capacity // 4)
     return min(n, self.capacity)
 
-  @property
-  def pad(self) -> int:
-    """Margin, in cells, of the padded scratch grids used for stamping."""
-    return self.window + self.max_step + 4
-
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)

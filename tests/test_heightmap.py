@@ -15,10 +15,11 @@ from conftest import dry_state
 stamp_jit = jax.jit(compute_height_map, static_argnums=0)
 
 
-def random_scene(config, params, seed, n=30):
+def random_scene(config, params, seed, n=30, margin=2.0):
   rng = np.random.default_rng(seed)
   state = dry_state(config, params, seed)
-  pos = rng.uniform([2, 2], [config.width - 2, config.height - 2], (n, 2))
+  pos = rng.uniform([margin, margin], [config.width - margin, config.height - margin],
+                    (n, 2))
   mass = rng.uniform(2e-6, 3e-4, n)
   state = dropsim.add_drops(config, state, pos, mass)
   p = state.particles
@@ -55,6 +56,24 @@ def test_height_and_id_map_match_numpy_reference(seed, params):
   stamps = reference.stamps(config, params, state.particles)
   for y, x in zip(*np.nonzero((ids != ref_ids) & covered)):
     assert stamps[ids[y, x]].get((x, y), 0.0) == pytest.approx(best[y, x], rel=rel, abs=2e-4)
+
+
+@pytest.mark.parametrize("shape", [(40, 36), (12, 10)])
+def test_shapes_over_the_pane_edges_match_numpy_reference(shape, params):
+  # Windows are clamped into the pane (heightmap._origin): drops centred on and
+  # beyond the edges, and a pane smaller than one window (extended scratch grid),
+  # must still get exactly their on-pane stamps.
+  config = dropsim.SimConfig(height=shape[0], width=shape[1], capacity=48, big_windows=24)
+  state = random_scene(config, params, 7, n=20 if shape[0] > 12 else 6, margin=-2.5)
+  out = stamp_jit(config, params, state)
+  ref_h, ref_ids, best = reference.height_and_ids(config, params, state)
+  rel = 2.0**-(23 - config.id_bits) * 2
+  np.testing.assert_allclose(np.asarray(out.height), ref_h, rtol=rel, atol=2e-4)
+  ids = np.asarray(out.ids)
+  assert np.all(ids[best > 1e-3] >= 0) and np.all(ids[best == 0] == -1)
+  edge = np.zeros(best.shape, bool)
+  edge[:3], edge[-3:], edge[:, :3], edge[:, -3:] = True, True, True, True
+  assert np.any((best > 0) & edge)  # the scene does stamp along the edges
 
 
 def test_too_many_big_shapes_are_counted_as_window_overflow(params):

@@ -100,12 +100,14 @@ def test_residual_droplet_is_not_swallowed_by_its_parent():
   assert list(live) == [0, 1] and float(out.particles.mass[0]) == pytest.approx(2 * M, rel=1e-6)
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_components_match_union_find_reference(seed):
+@pytest.mark.parametrize("seed, lo, hi", [(0, 3, 61), (1, 3, 61), (2, -1.5, 65.4)])
+def test_components_match_union_find_reference(seed, lo, hi):
+  # (lo, hi) = (-1.5, 65.4): drops on and over the edges, whose contact windows are
+  # clamped into the pane (merge._window_contacts).
   config = dropsim.SimConfig(height=64, width=64, capacity=96)
   rng = np.random.default_rng(seed)
   n = 80
-  pos = rng.uniform(3, 61, (n, 2))
+  pos = rng.uniform(lo, hi, (n, 2))
   mass = rng.uniform(0.2, 3, n) * M
   state = dropsim.add_drops(config, dry_state(config, PARAMS), pos, mass)
   p = state.particles

@@ -97,10 +97,43 @@ def _reach(size: int) -> int:
   return (size - 2) // 2
 
 
+def scratch_shape(config: SimConfig) -> tuple[int, int]:
+  """(rows, columns) of the grid that windows are stamped into and read from.
+
+  The pane itself when it is at least ``window + 2`` cells each way (the window and
+  the one-cell rim merging reads); a tiny pane is extended at its bottom and right.
+  """
+  side = config.window + 2
+  return max(config.height, side), max(config.width, side)
+
+
 def _origin(config: SimConfig, centre: jax.Array, size: int) -> jax.Array:
+  """Top-left cells (x, y) of windows of side ``size`` around ``centre``, clamped
+  into the scratch grid.
+
+  A shape fits its unclamped window; clamping moves the window towards the pane
+  by whole cells, and the part of the unclamped window that lies on the pane stays
+  inside the clamped one. Cell centres are integers either way, so every cell on
+  the pane gets exactly the stamp it would get unclamped, and no padded scratch
+  grid (and no crop) is needed.
+  """
+  hs, ws = scratch_shape(config)
   origin = jnp.floor(centre).astype(jnp.int32) - _reach(size)
-  limit = jnp.array([config.width, config.height]) + config.pad - size - 2
-  return jnp.clip(origin, -config.pad + 2, limit)
+  return jnp.clip(origin, 0, jnp.array([ws - size, hs - size], jnp.int32))
+
+
+def _partition(first: jax.Array) -> jax.Array:
+  """Slots with ``first`` set, then the others, each in slot order.
+
+  ``argsort(~first, stable=True)`` as two cumsums and one scatter (a sort of the
+  capacity cost ~0.1 ms on these CPUs).
+  """
+  n = first.shape[0]
+  num_first = jnp.sum(first, dtype=jnp.int32)
+  rank = jnp.where(first, jnp.cumsum(first, dtype=jnp.int32) - 1,
+                   num_first + jnp.cumsum(~first, dtype=jnp.int32) - 1)
+  return jnp.zeros((n,), jnp.int32).at[rank].set(jnp.arange(n, dtype=jnp.int32),
+                                                 unique_indices=True)
 
 
 def plan_windows(config: SimConfig, params: Params, p: Particles) -> WindowPlan:
@@ -129,7 +162,7 @@ def plan_windows(config: SimConfig, params: Params, p: Particles) -> WindowPlan:
                            _origin(config, centre, config.window), config.window),)
     return WindowPlan(start, end, radii, classes, jnp.zeros((), jnp.int32))
   needs_big = p.alive & (need > _reach(config.small_window))
-  order = jnp.argsort(~needs_big, stable=True).astype(jnp.int32)  # big first
+  order = _partition(needs_big)  # big first
   classes = tuple(WindowClass(slots, _origin(config, centre[slots], size), size)
                   for slots, size in ((order[:n_big], config.window),
                                       (order[n_big:], config.small_window)))
@@ -178,7 +211,7 @@ def _quantise_bits(config: SimConfig, h: jax.Array) -> jax.Array:
 
 
 # One scatter/gather element is a whole window row: ``window`` contiguous cells of
-# the flat padded grid. Besides being 2x faster than scattering single cells, this
+# the flat scratch grid. Besides being 2x faster than scattering single cells, this
 # form is exact: XLA's CPU scatter-max over single flat indices was seen to lose
 # updates where windows overlap (tests/test_heightmap.py compares with NumPy).
 _ROWS = jax.lax.ScatterDimensionNumbers(
@@ -221,7 +254,7 @@ def _decode_heights_jvp(mask, primals, tangents):
 
 
 def stamp(config: SimConfig, plan: WindowPlan, residual: jax.Array | None = None):
-  """Stamps every window into padded grids with the max rule.
+  """Stamps every window into the grid with the max rule.
 
   Args:
     plan: from ``plan_windows``. residual: (n,) bool or None, residual droplets.
@@ -230,14 +263,11 @@ def stamp(config: SimConfig, plan: WindowPlan, residual: jax.Array | None = None
     heights: (height, width) float32, the highest stamp of each cell (0 if none);
     ids: (height, width) int32, the slot of that stamp, -1 if none;
     residual_cells: (height, width) bool, the highest stamp is a residual
-      droplet's (all False if ``residual`` is None). A second scatter of the same
-      keys, masked to residual droplets, wins exactly where the first one's
-      winner is a residual droplet: no per-cell table look-up.
+      droplet's (all False if ``residual`` is None).
   """
-  pad = config.pad
-  hp, wp = config.height + 2 * pad, config.width + 2 * pad
+  hs, ws = scratch_shape(config)
   mask = (1 << config.id_bits) - 1
-  key_grid = jnp.full((hp * wp,), -1, jnp.int32)
+  key_grid = jnp.full((hs * ws,), -1, jnp.int32)
   rows, starts, keyss = [], [], []
   for cls in plan.classes:
     m, s = cls.slots.shape[0], cls.size
@@ -245,25 +275,21 @@ def stamp(config: SimConfig, plan: WindowPlan, residual: jax.Array | None = None
                            plan.radii[cls.slots], cls.origin, s)
     bits = _quantise_bits(config, jax.lax.stop_gradient(h_win))
     keys = jnp.where(bits > 0, bits | cls.slots[:, None, None], -1).reshape(m * s, s)
-    ys = cls.origin[:, 1, None] + pad + jnp.arange(s, dtype=jnp.int32)[None, :]
-    row_start = (ys * wp + cls.origin[:, 0, None] + pad).reshape(m * s, 1)
+    ys = cls.origin[:, 1, None] + jnp.arange(s, dtype=jnp.int32)[None, :]
+    row_start = (ys * ws + cls.origin[:, 0, None]).reshape(m * s, 1)
     key_grid = _scatter_rows(jax.lax.scatter_max, key_grid, row_start, keys)
     rows.append(h_win.reshape(m * s, s))
     starts.append(row_start)
     keyss.append(keys)
   heights = _decode_heights(mask, tuple(rows), key_grid, tuple(starts), tuple(keyss))
-  crop = lambda g: g.reshape(hp, wp)[pad:pad + config.height, pad:pad + config.width]
+  crop = lambda g: g.reshape(hs, ws)[:config.height, :config.width]
+  key_grid = crop(key_grid)
+  ids = jnp.where(key_grid >= 0, key_grid & mask, -1)
   if residual is None:
     residual_cells = jnp.zeros((config.height, config.width), bool)
   else:
-    res_grid = jnp.full((hp * wp,), -1, jnp.int32)
-    for cls, row_start, keys in zip(plan.classes, starts, keyss):
-      flag = jnp.repeat(residual[cls.slots], cls.size)[:, None]
-      res_grid = _scatter_rows(jax.lax.scatter_max, res_grid, row_start,
-                               jnp.where(flag, keys, -1))
-    residual_cells = crop((res_grid == key_grid) & (key_grid >= 0))
-  key_grid = crop(key_grid)
-  ids = jnp.where(key_grid >= 0, key_grid & mask, -1)
+    # A look-up of the winner's flag, fused into the pass that decodes the IDs.
+    residual_cells = (ids >= 0) & residual[jnp.maximum(ids, 0)]
   return crop(heights), ids, residual_cells
 
 

@@ -32,19 +32,21 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from dropsim.stages.heightmap import plan_windows
+from dropsim.stages.heightmap import plan_windows, scratch_shape
 from dropsim.types import Params, SimConfig, State
 
 
-def _window_contacts(config: SimConfig, padded: jax.Array, slots: jax.Array,
+def _window_contacts(config: SimConfig, grid: jax.Array, slots: jax.Array,
                      origin: jax.Array, size: int):
   """Contacts of the particles ``slots`` whose windows (side ``size``) start at
   ``origin``: (m, max_contacts) int32 slots (``capacity`` if unused), overflow (m,)."""
   n = config.capacity
   rim = size + 2
-  pad = config.pad
-  corner = origin - 1 + pad
-  owner = jax.vmap(lambda o: jax.lax.dynamic_slice(padded, (o[1], o[0]), (rim, rim)))(corner)
+  hs, ws = scratch_shape(config)
+  # The window and a one-cell rim, clamped into the grid like the window itself:
+  # it still holds every cell the particle owns and their neighbours on the pane.
+  corner = jnp.clip(origin - 1, 0, jnp.array([ws - rim, hs - rim], jnp.int32))
+  owner = jax.vmap(lambda o: jax.lax.dynamic_slice(grid, (o[1], o[0]), (rim, rim)))(corner)
   # (rim, rim, m): particles on the minor axis, so the shifts and the reductions
   # below vectorise over particles.
   owner = jnp.transpose(owner, (1, 2, 0))
@@ -76,11 +78,12 @@ def find_contacts(config: SimConfig, params: Params, state: State):
   n = config.capacity
   h, w = config.height, config.width
   plan = plan_windows(config, params, p)
-  padded = jnp.pad(state.ids, config.pad, constant_values=-1)
+  hs, ws = scratch_shape(config)
+  grid = jnp.pad(state.ids, ((0, hs - h), (0, ws - w)), constant_values=-1)  # no-op unless tiny
   contacts = jnp.full((n, config.max_contacts), n, jnp.int32)
   overflow = jnp.zeros((n,), bool)
   for cls in plan.classes:
-    c, o = _window_contacts(config, padded, cls.slots, cls.origin, cls.size)
+    c, o = _window_contacts(config, grid, cls.slots, cls.origin, cls.size)
     contacts = contacts.at[cls.slots].set(c, unique_indices=True)
     overflow = overflow.at[cls.slots].set(o, unique_indices=True)
   slot = jnp.arange(n, dtype=jnp.int32)
