@@ -7,7 +7,7 @@ import pytest
 
 import dropsim
 from dropsim.stages import assign_drop_shapes, compute_height_map
-from dropsim.stages.heightmap import drop_radius
+from dropsim.stages.heightmap import drop_radius, stamp_rounding
 
 import reference
 from conftest import dry_state
@@ -43,9 +43,9 @@ def test_height_and_id_map_match_numpy_reference(seed, params):
   out = stamp_jit(config, params, state)
   assert int(out.stats.window_overflow) == 0
   ref_h, ref_ids, best = reference.height_and_ids(config, params, state)
-  # Stamps are rounded down to 23 - id_bits mantissa bits (heightmap docstring);
+  # Stamps are rounded down by the key packing (heightmap.stamp_rounding);
   # float32 r^2 - d^2 loses digits near a rim, hence the absolute tolerance.
-  rel = 2.0**-(23 - config.id_bits) * 2
+  rel = stamp_rounding(config) * 2
   np.testing.assert_allclose(np.asarray(out.height), ref_h, rtol=rel, atol=2e-4)
   ids = np.asarray(out.ids)
   residual = np.asarray(state.particles.residual)
@@ -67,7 +67,7 @@ def test_shapes_over_the_pane_edges_match_numpy_reference(shape, params):
   state = random_scene(config, params, 7, n=20 if shape[0] > 12 else 6, margin=-2.5)
   out = stamp_jit(config, params, state)
   ref_h, ref_ids, best = reference.height_and_ids(config, params, state)
-  rel = 2.0**-(23 - config.id_bits) * 2
+  rel = stamp_rounding(config) * 2
   np.testing.assert_allclose(np.asarray(out.height), ref_h, rtol=rel, atol=2e-4)
   ids = np.asarray(out.ids)
   assert np.all(ids[best > 1e-3] >= 0) and np.all(ids[best == 0] == -1)

@@ -22,10 +22,12 @@ Speed: each particle stamps one fixed-size square window (``small_window`` for s
 that fit one, resting drops at the defaults; ``window`` for the
 ``num_big_windows`` particles that need more room), and the height and
 ID maps come from a single scatter-max of packed keys: the top bits of a key are the
-stamp height's float32 bits (positive floats order like their bit patterns), the low
-``config.id_bits`` bits the particle slot. Stamp heights are therefore rounded down
-to 23 - id_bits mantissa bits (relative 2^-(23 - id_bits), 6e-5 at capacity 512).
-Gradients reach the winning stamp of each cell through a custom JVP.
+stamp height's float32 bits (positive floats order like their bit patterns), then
+``config.id_bits`` bits of particle slot, and the lowest bit says whether the
+particle is a residual droplet (``key_low_bits``). Stamp heights are therefore
+rounded down to 22 - id_bits mantissa bits (``stamp_rounding``: relative
+2^-(22 - id_bits), 1.2e-4 at capacity 512). Gradients reach the winning stamp of
+each cell through a custom JVP.
 """
 
 from __future__ import annotations
@@ -205,8 +207,18 @@ def window_heights(start, end, radii, origin, size: int):
   return _util.safe_sqrt(q)
 
 
+def key_low_bits(config: SimConfig) -> int:
+  """Low bits of a packed stamp key below the height: the slot, then the residual flag."""
+  return config.id_bits + 1
+
+
+def stamp_rounding(config: SimConfig) -> float:
+  """Largest relative rounding of a stamp height by the key packing."""
+  return 2.0 ** -(23 - key_low_bits(config))
+
+
 def _quantise_bits(config: SimConfig, h: jax.Array) -> jax.Array:
-  mask = (1 << config.id_bits) - 1
+  mask = (1 << key_low_bits(config)) - 1
   return jax.lax.bitcast_convert_type(h, jnp.int32) & ~mask
 
 
@@ -264,9 +276,14 @@ def stamp(config: SimConfig, plan: WindowPlan, residual: jax.Array | None = None
     ids: (height, width) int32, the slot of that stamp, -1 if none;
     residual_cells: (height, width) bool, the highest stamp is a residual
       droplet's (all False if ``residual`` is None).
+
+  A slot's stamps all carry the same flag, so the flag never decides a winner:
+  slots order keys exactly as before it was added.
   """
   hs, ws = scratch_shape(config)
-  mask = (1 << config.id_bits) - 1
+  mask = (1 << key_low_bits(config)) - 1
+  if residual is None:
+    residual = jnp.zeros(plan.radii.shape[:1], bool)
   key_grid = jnp.full((hs * ws,), -1, jnp.int32)
   rows, starts, keyss = [], [], []
   for cls in plan.classes:
@@ -274,7 +291,8 @@ def stamp(config: SimConfig, plan: WindowPlan, residual: jax.Array | None = None
     h_win = window_heights(plan.start[cls.slots], plan.end[cls.slots],
                            plan.radii[cls.slots], cls.origin, s)
     bits = _quantise_bits(config, jax.lax.stop_gradient(h_win))
-    keys = jnp.where(bits > 0, bits | cls.slots[:, None, None], -1).reshape(m * s, s)
+    low = (cls.slots << 1) | residual[cls.slots].astype(jnp.int32)
+    keys = jnp.where(bits > 0, bits | low[:, None, None], -1).reshape(m * s, s)
     ys = cls.origin[:, 1, None] + jnp.arange(s, dtype=jnp.int32)[None, :]
     row_start = (ys * ws + cls.origin[:, 0, None]).reshape(m * s, 1)
     key_grid = _scatter_rows(jax.lax.scatter_max, key_grid, row_start, keys)
@@ -284,12 +302,11 @@ def stamp(config: SimConfig, plan: WindowPlan, residual: jax.Array | None = None
   heights = _decode_heights(mask, tuple(rows), key_grid, tuple(starts), tuple(keyss))
   crop = lambda g: g.reshape(hs, ws)[:config.height, :config.width]
   key_grid = crop(key_grid)
-  ids = jnp.where(key_grid >= 0, key_grid & mask, -1)
-  if residual is None:
-    residual_cells = jnp.zeros((config.height, config.width), bool)
-  else:
-    # A look-up of the winner's flag, fused into the pass that decodes the IDs.
-    residual_cells = (ids >= 0) & residual[jnp.maximum(ids, 0)]
+  stamped = key_grid >= 0
+  ids = jnp.where(stamped, (key_grid & mask) >> 1, -1)
+  # The winner's residual flag rides in the key: no per-cell look-up (a gather per
+  # cell cost 0.2 ms at 500^2).
+  residual_cells = stamped & ((key_grid & 1) == 1)
   return crop(heights), ids, residual_cells
 
 
