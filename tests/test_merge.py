@@ -125,3 +125,20 @@ def test_components_match_union_find_reference(seed, lo, hi):
     assert bool(q.alive[lowest])
     assert float(q.mass[lowest]) == pytest.approx(float(np.sum(np.asarray(mass)[g])), rel=1e-5)
   assert any(len(g) > 2 for g in groups)  # the scene has real clusters
+
+
+@pytest.mark.parametrize("count", [0, 1, 8, 9, 40])
+def test_relabel_matches_a_table_look_up(count):
+  # merge.relabel takes three paths: nothing moved, up to REMAP_UNROLL moved slots
+  # (compares), more (a table look-up). All must equal new_slot[ids].
+  from dropsim.stages.merge import REMAP_UNROLL, relabel
+  assert REMAP_UNROLL == 8  # the counts above straddle it
+  rng = np.random.default_rng(count)
+  n = 64
+  ids = rng.integers(-1, n, (20, 24)).astype(np.int32)
+  moved = np.zeros(n, bool)
+  moved[rng.choice(n, count, replace=False)] = True
+  new_slot = np.where(moved, rng.integers(-1, n, n), np.arange(n)).astype(np.int32)
+  got = jax.jit(relabel)(jnp.asarray(ids), jnp.asarray(moved), jnp.asarray(new_slot))
+  want = np.where(ids >= 0, new_slot[np.maximum(ids, 0)], -1)
+  np.testing.assert_array_equal(np.asarray(got), want)

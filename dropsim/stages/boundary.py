@@ -7,9 +7,9 @@ and y in [-0.5, height - 0.5). A particle outside is removed; its mass is booked
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 
+from dropsim.stages.merge import relabel
 from dropsim.types import Params, SimConfig, State
 
 
@@ -20,11 +20,9 @@ def remove_departed(config: SimConfig, params: Params, state: State) -> State:
   gone = p.alive & ((x < -0.5) | (x >= config.width - 0.5)
                     | (y < -0.5) | (y >= config.height - 0.5))
   left = jnp.sum(jnp.where(gone, p.mass, 0.0))
-  table = jnp.concatenate([jnp.zeros((1,), bool), gone])
-  # Most steps nobody leaves: skip the pass over the grid then (under vmap the
-  # cond becomes a select and both branches run).
-  ids = jax.lax.cond(jnp.any(gone), lambda ids: jnp.where(table[ids + 1], -1, ids),
-                     lambda ids: ids, state.ids)
+  # Most steps nobody leaves, and relabel skips the grid then.
+  keep = jnp.arange(config.capacity, dtype=jnp.int32)
+  ids = relabel(state.ids, gone, jnp.where(gone, -1, keep))
   particles = p.replace(alive=p.alive & ~gone, mass=jnp.where(gone, 0.0, p.mass))
   return state.replace(particles=particles, ids=ids,
                        ledger=state.ledger.replace(left=state.ledger.left + left))

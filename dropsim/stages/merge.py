@@ -54,17 +54,29 @@ def _window_contacts(config: SimConfig, grid: jax.Array, slots: jax.Array,
   rows = own[:-2] | own[1:-1] | own[2:]
   near = rows[:, :-2] | rows[:, 1:-1] | rows[:, 2:]  # 3x3 dilation
   cand = jnp.where(near & (owner >= 0) & (owner != slots), owner, n).reshape(-1, slots.shape[0])
-  # The smallest and the largest contact first (one reduction each), then the
-  # next smallest ones; what is left over is counted as overflow.
+  # The smallest and the largest contact first (one reduction each). A window with
+  # a third contact strictly between them is rare, so the next smallest ones are
+  # only looked for (for every particle of the class) in steps that have one.
   lo = jnp.min(cand, axis=0)
   hi = jnp.max(jnp.where(cand < n, cand, -1), axis=0)
   found = [lo, jnp.where(hi > lo, hi, n)]
-  last = lo
-  for _ in range(config.max_contacts - 2):
-    last = jnp.min(jnp.where(cand > last, cand, n), axis=0)
-    found.append(jnp.where(last < hi, last, n))
-  overflow = jnp.any((cand > last) & (cand < hi), axis=0)
-  return jnp.stack(found, axis=1), overflow
+  more = config.max_contacts - 2
+
+  def middle(cand):
+    last, mid = lo, []
+    for _ in range(more):
+      last = jnp.min(jnp.where(cand > last, cand, n), axis=0)
+      mid.append(jnp.where(last < hi, last, n))
+    overflow = jnp.any((cand > last) & (cand < hi), axis=0)
+    return jnp.stack(mid, axis=1), overflow
+
+  between = jnp.any((cand > lo) & (cand < hi), axis=0)
+  none = lambda cand: (jnp.full((slots.shape[0], more), n, jnp.int32), between)
+  if more:
+    mid, overflow = jax.lax.cond(jnp.any(between), middle, none, cand)
+  else:
+    mid, overflow = none(cand)[0][:, :0], between
+  return jnp.concatenate([jnp.stack(found, axis=1), mid], axis=1), overflow
 
 
 def find_contacts(config: SimConfig, params: Params, state: State):
@@ -124,6 +136,40 @@ def connected_components(contacts: jax.Array, valid: jax.Array) -> jax.Array:
   return labels
 
 
+REMAP_UNROLL = 8  # absorbed slots relabelled by compares, above it by a table look-up
+
+
+def relabel(ids: jax.Array, moved: jax.Array, new_slot: jax.Array) -> jax.Array:
+  """The ID map after the slots ``moved`` became ``new_slot[moved]``.
+
+  Args:
+    ids: (H, W) int32 slots, -1 where empty. moved: (n,) bool.
+    new_slot: (n,) int32, the slot each moved slot's cells now belong to (-1: none).
+
+  Skips the grid in steps where nothing moved. Up to ``REMAP_UNROLL`` moved slots
+  (nearly every step) are relabelled by that many compare-and-selects in one fused
+  pass; a table look-up per cell (a gather, 2-3x slower on XLA:CPU) is used beyond.
+  Under vmap the branches become selects and all run.
+  """
+  n = moved.shape[0]
+  k = min(REMAP_UNROLL, n)
+  which = jnp.nonzero(moved, size=k, fill_value=n)[0]
+  target = new_slot.at[which].get(mode="fill", fill_value=-1)
+
+  def few(ids):
+    out = ids
+    for j in range(k):  # which[j] == n (unused) matches no cell
+      out = jnp.where(ids == which[j], target[j], out)
+    return out
+
+  def many(ids):
+    return jnp.where(ids >= 0, new_slot[jnp.maximum(ids, 0)], -1)
+
+  count = jnp.sum(moved, dtype=jnp.int32)
+  branch = jnp.where(count == 0, 0, jnp.where(count <= k, 1, 2))
+  return jax.lax.switch(branch, (lambda ids: ids, few, many), ids)
+
+
 def merge_drops(config: SimConfig, params: Params, state: State) -> State:
   """Merges every connected group of touching drops into one particle.
 
@@ -172,10 +218,7 @@ def merge_drops(config: SimConfig, params: Params, state: State) -> State:
       alive=p.alive & ~absorbed)
 
   new_slot = jnp.where(grouped, lowest[root], slots)
-  # Skip the pass over the grid in steps without a merge (a select under vmap).
-  ids = jax.lax.cond(jnp.any(absorbed),
-                     lambda ids: jnp.where(ids >= 0, new_slot[jnp.maximum(ids, 0)], -1),
-                     lambda ids: ids, state.ids)
+  ids = relabel(state.ids, absorbed, new_slot)
   stats = state.stats.replace(
       merges=state.stats.merges + jnp.sum(absorbed, dtype=jnp.int32),
       contact_overflow=state.stats.contact_overflow + jnp.any(overflow).astype(jnp.int32))
