@@ -150,10 +150,12 @@ def plan_windows(config: SimConfig, params: Params, p: Particles) -> WindowPlan:
   start, end, radii = stamp_primitives(config, params, p)
   start, end, radii = (jax.lax.stop_gradient(x) for x in (start, end, radii))
   used = (radii > 0)[..., None]
-  pts = jnp.concatenate([start, end], axis=1)
-  used2 = jnp.concatenate([used, used], axis=1)
-  lo = jnp.min(jnp.where(used2, pts, jnp.inf), axis=1)
-  hi = jnp.max(jnp.where(used2, pts, -jnp.inf), axis=1)
+  # Bounding box over the 2 x max_hemispheres end points, as elementwise min/max:
+  # XLA:CPU hands axis reductions this small to a library call that costs more.
+  pts = [x[:, j] for x in (start, end) for j in range(x.shape[1])]
+  flags = [used[:, j] for _ in range(2) for j in range(used.shape[1])]
+  lo = functools.reduce(jnp.minimum, [jnp.where(u, q, jnp.inf) for q, u in zip(pts, flags)])
+  hi = functools.reduce(jnp.maximum, [jnp.where(u, q, -jnp.inf) for q, u in zip(pts, flags)])
   some = jnp.isfinite(lo[:, 0])
   centre = jnp.where(some[:, None], 0.5 * (lo + hi), 0.0)
   half = jnp.where(some[:, None], 0.5 * (hi - lo), 0.0)

@@ -166,8 +166,14 @@ def relabel(ids: jax.Array, moved: jax.Array, new_slot: jax.Array) -> jax.Array:
     return jnp.where(ids >= 0, new_slot[jnp.maximum(ids, 0)], -1)
 
   count = jnp.sum(moved, dtype=jnp.int32)
-  branch = jnp.where(count == 0, 0, jnp.where(count <= k, 1, 2))
-  return jax.lax.switch(branch, (lambda ids: ids, few, many), ids)
+  # While loops of zero or one trip, not conds: XLA copies the grid out of a cond
+  # (0.07 ms at 500^2) and out of a loop body that holds one, while a loop body
+  # that is one fused pass updates its carry in place.
+  def once(todo, fn, ids):
+    return jax.lax.while_loop(lambda c: c[0], lambda c: (False, fn(c[1])), (todo, ids))[1]
+
+  ids = once((count > 0) & (count <= k), few, ids)
+  return once(count > k, many, ids)
 
 
 def merge_drops(config: SimConfig, params: Params, state: State) -> State:
