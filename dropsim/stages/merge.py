@@ -36,11 +36,46 @@ from dropsim.stages.heightmap import plan_windows, scratch_shape
 from dropsim.types import Params, SimConfig, State
 
 
+# Particles whose window holds another particle's cell, per pass of the contact
+# loop, as a fraction of the window class: about 10% of the small windows (resting
+# drops) and 30% of the big ones (moving drops, near their trails' neighbours) are
+# busy in the rain benchmark at 500 drops, so one pass nearly always suffices.
+BUSY_FRACTION_SMALL = 4   # 1/4 of the small-window class per pass
+BUSY_FRACTION_BIG = 2     # 1/2 of the big-window class per pass
+
+
+def _contacts_of(config: SimConfig, owner: jax.Array, slots: jax.Array):
+  """Contacts from windows ``owner`` (rim, rim, k) of the particles ``slots`` (k,)."""
+  n = config.capacity
+  k = slots.shape[0]
+  own = jnp.pad(owner == slots, ((1, 1), (1, 1), (0, 0)))
+  rows = own[:-2] | own[1:-1] | own[2:]
+  near = rows[:, :-2] | rows[:, 1:-1] | rows[:, 2:]  # 3x3 dilation
+  cand = jnp.where(near & (owner >= 0) & (owner != slots), owner, n).reshape(-1, k)
+  # The smallest and the largest contact, then the next smallest ones; what is
+  # left over is counted as overflow.
+  lo = jnp.min(cand, axis=0)
+  hi = jnp.max(jnp.where(cand < n, cand, -1), axis=0)
+  found = [lo, jnp.where(hi > lo, hi, n)]
+  last = lo
+  for _ in range(config.max_contacts - 2):
+    last = jnp.min(jnp.where(cand > last, cand, n), axis=0)
+    found.append(jnp.where(last < hi, last, n))
+  overflow = jnp.any((cand > last) & (cand < hi), axis=0)
+  return jnp.stack(found, axis=1), overflow
+
+
 def _window_contacts(config: SimConfig, grid: jax.Array, slots: jax.Array,
                      origin: jax.Array, size: int):
   """Contacts of the particles ``slots`` whose windows (side ``size``) start at
-  ``origin``: (m, max_contacts) int32 slots (``capacity`` if unused), overflow (m,)."""
+  ``origin``: (m, max_contacts) int32 slots (``capacity`` if unused), overflow (m,).
+
+  Most windows hold no other particle's cell. Only those that do (``busy``) go
+  through the dilation and the reductions, a fixed number at a time in a while
+  loop (one trip in nearly every step): the others have no contact.
+  """
   n = config.capacity
+  m = slots.shape[0]
   rim = size + 2
   hs, ws = scratch_shape(config)
   # The window and a one-cell rim, clamped into the grid like the window itself:
@@ -48,35 +83,29 @@ def _window_contacts(config: SimConfig, grid: jax.Array, slots: jax.Array,
   corner = jnp.clip(origin - 1, 0, jnp.array([ws - rim, hs - rim], jnp.int32))
   owner = jax.vmap(lambda o: jax.lax.dynamic_slice(grid, (o[1], o[0]), (rim, rim)))(corner)
   # (rim, rim, m): particles on the minor axis, so the shifts and the reductions
-  # below vectorise over particles.
+  # vectorise over particles.
   owner = jnp.transpose(owner, (1, 2, 0))
-  own = jnp.pad(owner == slots, ((1, 1), (1, 1), (0, 0)))
-  rows = own[:-2] | own[1:-1] | own[2:]
-  near = rows[:, :-2] | rows[:, 1:-1] | rows[:, 2:]  # 3x3 dilation
-  cand = jnp.where(near & (owner >= 0) & (owner != slots), owner, n).reshape(-1, slots.shape[0])
-  # The smallest and the largest contact first (one reduction each). A window with
-  # a third contact strictly between them is rare, so the next smallest ones are
-  # only looked for (for every particle of the class) in steps that have one.
-  lo = jnp.min(cand, axis=0)
-  hi = jnp.max(jnp.where(cand < n, cand, -1), axis=0)
-  found = [lo, jnp.where(hi > lo, hi, n)]
-  more = config.max_contacts - 2
+  busy = jnp.any((owner >= 0) & (owner != slots), axis=(0, 1))
+  part = BUSY_FRACTION_BIG if size == config.window else BUSY_FRACTION_SMALL
+  k = min(m, max(1, -(-m // part)))
+  rank = jnp.cumsum(busy, dtype=jnp.int32) - 1
+  num_busy = jnp.sum(busy, dtype=jnp.int32)
 
-  def middle(cand):
-    last, mid = lo, []
-    for _ in range(more):
-      last = jnp.min(jnp.where(cand > last, cand, n), axis=0)
-      mid.append(jnp.where(last < hi, last, n))
-    overflow = jnp.any((cand > last) & (cand < hi), axis=0)
-    return jnp.stack(mid, axis=1), overflow
+  def body(carry):
+    start, contacts, overflow = carry
+    # Columns of the busy particles ranked start .. start + k - 1 (m: none).
+    slot_of = jnp.full((k,), m, jnp.int32).at[jnp.where(busy, rank - start, k)].set(
+        jnp.arange(m, dtype=jnp.int32), mode="drop")
+    col = jnp.minimum(slot_of, m - 1)
+    c, o = _contacts_of(config, owner[:, :, col], jnp.where(slot_of < m, slots[col], -2))
+    contacts = contacts.at[slot_of].set(c, mode="drop", unique_indices=True)
+    overflow = overflow.at[slot_of].set(o, mode="drop", unique_indices=True)
+    return start + k, contacts, overflow
 
-  between = jnp.any((cand > lo) & (cand < hi), axis=0)
-  none = lambda cand: (jnp.full((slots.shape[0], more), n, jnp.int32), between)
-  if more:
-    mid, overflow = jax.lax.cond(jnp.any(between), middle, none, cand)
-  else:
-    mid, overflow = none(cand)[0][:, :0], between
-  return jnp.concatenate([jnp.stack(found, axis=1), mid], axis=1), overflow
+  init = (jnp.int32(0), jnp.full((m, config.max_contacts), n, jnp.int32),
+          jnp.zeros((m,), bool))
+  _, contacts, overflow = jax.lax.while_loop(lambda c: c[0] < num_busy, body, init)
+  return contacts, overflow
 
 
 def find_contacts(config: SimConfig, params: Params, state: State):
