@@ -82,10 +82,7 @@ def _window_contacts(config: SimConfig, grid: jax.Array, slots: jax.Array,
   # it still holds every cell the particle owns and their neighbours on the pane.
   corner = jnp.clip(origin - 1, 0, jnp.array([ws - rim, hs - rim], jnp.int32))
   owner = jax.vmap(lambda o: jax.lax.dynamic_slice(grid, (o[1], o[0]), (rim, rim)))(corner)
-  # (rim, rim, m): particles on the minor axis, so the shifts and the reductions
-  # vectorise over particles.
-  owner = jnp.transpose(owner, (1, 2, 0))
-  busy = jnp.any((owner >= 0) & (owner != slots), axis=(0, 1))
+  busy = jnp.any((owner >= 0) & (owner != slots[:, None, None]), axis=(1, 2))
   part = BUSY_FRACTION_BIG if size == config.window else BUSY_FRACTION_SMALL
   k = min(m, max(1, -(-m // part)))
   rank = jnp.cumsum(busy, dtype=jnp.int32) - 1
@@ -97,7 +94,10 @@ def _window_contacts(config: SimConfig, grid: jax.Array, slots: jax.Array,
     slot_of = jnp.full((k,), m, jnp.int32).at[jnp.where(busy, rank - start, k)].set(
         jnp.arange(m, dtype=jnp.int32), mode="drop")
     col = jnp.minimum(slot_of, m - 1)
-    c, o = _contacts_of(config, owner[:, :, col], jnp.where(slot_of < m, slots[col], -2))
+    # (rim, rim, k): particles on the minor axis, so the shifts and the reductions
+    # vectorise over particles.
+    chunk = jnp.transpose(owner[col], (1, 2, 0))
+    c, o = _contacts_of(config, chunk, jnp.where(slot_of < m, slots[col], -2))
     contacts = contacts.at[slot_of].set(c, mode="drop", unique_indices=True)
     overflow = overflow.at[slot_of].set(o, mode="drop", unique_indices=True)
     return start + k, contacts, overflow
