@@ -56,6 +56,8 @@ def init(config: SimConfig, params: Params, key: jax.Array) -> State:
       ids=jnp.full((config.height, config.width), -1, jnp.int32),
       affinity=affinity,
       residual_cells=jnp.zeros((config.height, config.width), bool),
+      windows=jnp.zeros((config.capacity, 3), jnp.int32).at[:, 0].set(
+          jnp.arange(config.capacity, dtype=jnp.int32)),
       key=key,
       step=izero,
       next_id=izero,

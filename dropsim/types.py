@@ -306,6 +306,11 @@ class State:
     residual_cells: (height, width) bool, cells whose highest stamp in this step's
       height map came from a residual droplet: the cells erosion spares (§5.2).
       Rebuilt by the height-map stage each step.
+    windows: (capacity, 3) int32, the stamping windows of this step's height map,
+      one row per particle as (slot, x, y) of the window's top-left cell: rows
+      ``[0, SimConfig.num_big_windows)`` are ``SimConfig.window`` cells wide, the
+      others ``SimConfig.small_window``. Merging reads the ID map in them (§6).
+      Rebuilt by the height-map stage each step.
     key: (2,) uint32, the run's PRNG key data (threefry). Per-step keys are
       ``fold_in(key, step)``; stored raw so the state is a plain numeric pytree
       (chex assertions, checkpoints, sharding).
@@ -320,6 +325,7 @@ class State:
   ids: Array
   affinity: Array
   residual_cells: Array
+  windows: Array
   key: Array
   step: Array
   next_id: Array

@@ -174,6 +174,21 @@ def plan_windows(config: SimConfig, params: Params, p: Particles) -> WindowPlan:
   return WindowPlan(start, end, radii, classes, overflow)
 
 
+def pack_windows(plan: WindowPlan) -> jax.Array:
+  """The plan's windows as ``State.windows`` rows (slot, x, y), big windows first."""
+  return jnp.concatenate([jnp.concatenate([cls.slots[:, None], cls.origin], axis=1)
+                          for cls in plan.classes], axis=0)
+
+
+def window_classes(config: SimConfig, windows: jax.Array) -> tuple:
+  """``State.windows`` back as WindowClass tuples (the inverse of ``pack_windows``)."""
+  n_big = config.num_big_windows
+  if n_big >= config.capacity:
+    return (WindowClass(windows[:, 0], windows[:, 1:], config.window),)
+  return (WindowClass(windows[:n_big, 0], windows[:n_big, 1:], config.window),
+          WindowClass(windows[n_big:, 0], windows[n_big:, 1:], config.small_window))
+
+
 def window_heights(start, end, radii, origin, size: int):
   """Stamp heights of every cell of every window.
 
@@ -327,4 +342,5 @@ def compute_height_map(config: SimConfig, params: Params, state: State) -> State
   heights, ids, residual_cells = stamp(config, plan, p.residual & p.alive)
   stats = state.stats.replace(window_overflow=state.stats.window_overflow + plan.overflow)
   return state.replace(height=jnp.maximum(state.height, heights), ids=ids,
-                       residual_cells=residual_cells, stats=stats)
+                       residual_cells=residual_cells, windows=pack_windows(plan),
+                       stats=stats)

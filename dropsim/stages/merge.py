@@ -32,7 +32,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from dropsim.stages.heightmap import plan_windows, scratch_shape
+from dropsim.stages.heightmap import scratch_shape, window_classes
 from dropsim.types import Params, SimConfig, State
 
 
@@ -109,21 +109,22 @@ def _window_contacts(config: SimConfig, grid: jax.Array, slots: jax.Array,
 
 
 def find_contacts(config: SimConfig, params: Params, state: State):
-  """Touching drops of each particle, read from the ID map.
+  """Touching drops of each particle, read from the ID map in the windows it was
+  stamped with (``state.windows``, set by the height-map stage).
 
   Returns:
     contacts: (capacity, max_contacts + 1) int32 slots, ``capacity`` where unused;
     overflow: (capacity,) bool, more contacts than ``max_contacts`` were seen.
   """
+  del params
   p = state.particles
   n = config.capacity
   h, w = config.height, config.width
-  plan = plan_windows(config, params, p)
   hs, ws = scratch_shape(config)
   grid = jnp.pad(state.ids, ((0, hs - h), (0, ws - w)), constant_values=-1)  # no-op unless tiny
   contacts = jnp.full((n, config.max_contacts), n, jnp.int32)
   overflow = jnp.zeros((n,), bool)
-  for cls in plan.classes:
+  for cls in window_classes(config, state.windows):
     c, o = _window_contacts(config, grid, cls.slots, cls.origin, cls.size)
     contacts = contacts.at[cls.slots].set(c, unique_indices=True)
     overflow = overflow.at[cls.slots].set(o, unique_indices=True)
