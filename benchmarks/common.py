@@ -219,9 +219,12 @@ def time_interleaved(fns: Sequence[Callable], *args, cycle: Sequence[tuple] | No
 # Scenes --------------------------------------------------------------------------
 
 def capacity_for(num_drops: int) -> int:
-  """Particle capacity for a scene of ``num_drops`` drops: the next power of two
-  >= 1.1 x drops (room for residual droplets and rain between top-ups)."""
-  return 1 << max(4, math.ceil(math.log2(1.1 * num_drops)))
+  """Particle capacity for a scene of ``num_drops`` drops: 1.15 x drops rounded up
+  to a multiple of 64 (room for the residual droplets and rain of one timed chunk
+  between top-ups; 576 for 500 drops, 320 for 250). Per-particle work scales with
+  the capacity, not the live count, so a power of two (1024 for 500) would time
+  twice the slots the scene needs."""
+  return max(64, 64 * math.ceil(1.15 * num_drops / 64))
 
 
 def bench_config(size: int, num_drops: int, capacity: int | None = None,

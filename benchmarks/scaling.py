@@ -6,8 +6,8 @@
 
 Default: two sweeps through a common point, grids 256^2 -> 2048^2 at ``--drops-at``
 (500) drops, and drops 250 -> 4000 at ``--size-at`` (1024^2). Each point is a
-steady scene (``common.steady_scene``; capacity = next power of two >= 1.1 x drops)
-timed per step inside a ``--chunk``-step ``lax.scan`` rollout.
+steady scene (``common.steady_scene``; capacity ``common.capacity_for``: 1.15 x
+drops rounded up to 64) timed per step inside a ``--chunk``-step ``lax.scan`` rollout.
 
 For each sweep it prints the marginal cost (least-squares slope: microseconds per
 1000 cells, per drop) and the growth exponent k of time ~ size^k from a log-log

@@ -31,7 +31,8 @@ def main(argv=None):
   ap.add_argument("--size", type=int, default=500, help="grid side, cells")
   ap.add_argument("--drops", type=int, default=500, help="live particles to hold")
   ap.add_argument("--capacity", type=int, default=None,
-                  help="particle capacity (default: next power of two >= 1.1 x drops)")
+                  help="particle capacity (default: common.capacity_for, 1.15 x drops "
+                       "rounded up to 64)")
   ap.add_argument("--chunk", type=int, default=20,
                   help="steps per timed scan rollout (which also observes the live count)")
   ap.add_argument("--repeats", type=int, default=15, help="timed rollouts (at least)")
