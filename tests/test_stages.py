@@ -11,7 +11,7 @@ import dropsim
 from dropsim.stages import (apply_external_force, assign_drop_shapes, choose_direction,
                             leave_residual_droplets, rain, remove_departed,
                             smooth_and_erode)
-from dropsim.stages.direction import REGION_DX
+from dropsim.stages.direction import REGION_DX, _sum_regions, region_cells
 from dropsim.stages.heightmap import drop_radius
 from dropsim.stages.residual import residual_probability
 from dropsim.stages.shapes import STEPS
@@ -132,6 +132,23 @@ def test_dry_glass_moves_towards_highest_affinity(params, k):
   out = direction(CONFIG, params, state.replace(affinity=affinity))
   v = np.asarray(out.particles.vel)[0]
   assert np.sign(v[0]) == np.sign(REGION_DX[k]) and v[1] > 0
+
+
+@pytest.mark.parametrize("shape", [(30, 26), (12, 7)])
+def test_region_sums_match_per_cell_sums_up_to_and_over_the_edges(shape):
+  # direction._sum_regions reads row segments clamped into the pane; every cell
+  # of a region must still count once, and cells beyond the pane as 0.
+  rng = np.random.default_rng(5)
+  h, w = shape
+  grid = rng.uniform(0, 1, shape).astype(np.float32)
+  pos = rng.uniform(-6, max(h, w) + 6, (200, 2)).astype(np.float32)
+  radius = rng.uniform(0, 5, 200).astype(np.float32)
+  xs, ys, _ = (np.asarray(a) for a in region_cells(jnp.asarray(pos), jnp.asarray(radius)))
+  inside = (xs >= 0) & (xs < w) & (ys >= 0) & (ys < h)
+  want = np.where(inside, grid[np.clip(ys, 0, h - 1), np.clip(xs, 0, w - 1)], 0).sum(-1)
+  got = jax.jit(_sum_regions)(jnp.asarray(grid), jnp.asarray(xs), jnp.asarray(ys))
+  np.testing.assert_allclose(np.asarray(got), want, rtol=1e-6, atol=1e-6)
+  assert np.any(inside.any(-1) & ~inside.all(-1))  # some regions straddle an edge
 
 
 def test_equal_affinity_gives_random_downward_direction(params):
