@@ -267,8 +267,8 @@ def _decode_heights(mask, h_rows, key_grid, row_start, keys):
   h_rows, row_start, keys: tuples with one entry per window class.
   """
   del h_rows, row_start, keys
-  bits = key_grid & ~mask
-  return jnp.where(key_grid >= 0, jax.lax.bitcast_convert_type(bits, jnp.float32), 0.0)
+  # An unstamped cell holds key 0, whose height bits are those of +0.0.
+  return jax.lax.bitcast_convert_type(key_grid & ~mask, jnp.float32)
 
 
 @_decode_heights.defjvp
@@ -277,7 +277,7 @@ def _decode_heights_jvp(mask, primals, tangents):
   out = _decode_heights(mask, h_rows, key_grid, row_start, keys)
   dh = jnp.zeros(key_grid.shape, out.dtype)
   for dh_rows, starts, k in zip(tangents[0], row_start, keys):
-    won = _gather_rows(key_grid, starts, k.shape[1]) == k
+    won = (_gather_rows(key_grid, starts, k.shape[1]) == k) & (k > 0)
     dh = _scatter_rows(jax.lax.scatter_add, dh, starts, jnp.where(won, dh_rows, 0.0))
   return out, dh
 
@@ -301,7 +301,8 @@ def stamp(config: SimConfig, plan: WindowPlan, residual: jax.Array | None = None
   mask = (1 << key_low_bits(config)) - 1
   if residual is None:
     residual = jnp.zeros(plan.radii.shape[:1], bool)
-  key_grid = jnp.full((hs * ws,), -1, jnp.int32)
+  # Keys of stamped cells are > 0 (positive height bits), so the empty grid is 0.
+  key_grid = jnp.zeros((hs * ws,), jnp.int32)
   rows, starts, keyss = [], [], []
   for cls in plan.classes:
     m, s = cls.slots.shape[0], cls.size
@@ -309,7 +310,7 @@ def stamp(config: SimConfig, plan: WindowPlan, residual: jax.Array | None = None
                            plan.radii[cls.slots], cls.origin, s)
     bits = _quantise_bits(config, jax.lax.stop_gradient(h_win))
     low = (cls.slots << 1) | residual[cls.slots].astype(jnp.int32)
-    keys = jnp.where(bits > 0, bits | low[:, None, None], -1).reshape(m * s, s)
+    keys = jnp.where(bits > 0, bits | low[:, None, None], 0).reshape(m * s, s)
     ys = cls.origin[:, 1, None] + jnp.arange(s, dtype=jnp.int32)[None, :]
     row_start = (ys * ws + cls.origin[:, 0, None]).reshape(m * s, 1)
     key_grid = _scatter_rows(jax.lax.scatter_max, key_grid, row_start, keys)
@@ -319,7 +320,7 @@ def stamp(config: SimConfig, plan: WindowPlan, residual: jax.Array | None = None
   heights = _decode_heights(mask, tuple(rows), key_grid, tuple(starts), tuple(keyss))
   crop = lambda g: g.reshape(hs, ws)[:config.height, :config.width]
   key_grid = crop(key_grid)
-  stamped = key_grid >= 0
+  stamped = key_grid > 0
   ids = jnp.where(stamped, (key_grid & mask) >> 1, -1)
   # The winner's residual flag rides in the key: no per-cell look-up (a gather per
   # cell cost 0.2 ms at 500^2).
