@@ -37,10 +37,10 @@ from dropsim.types import Params, SimConfig, State
 
 
 # Particles whose window holds another particle's cell, per pass of the contact
-# loop, as a fraction of the window class: about 10% of the small windows (resting
-# drops) and 30% of the big ones (moving drops, near their trails' neighbours) are
-# busy in the rain benchmark at 500 drops, so one pass nearly always suffices.
-BUSY_FRACTION_SMALL = 4   # 1/4 of the small-window class per pass
+# loop, as a fraction of the window class: 8-15% of the small windows (resting
+# drops) and 25-35% of the big ones (moving drops) were busy in the rain benchmark
+# at 500 drops on 500^2, so one pass nearly always suffices; more take more passes.
+BUSY_FRACTION_SMALL = 6   # 1/6 of the small-window class per pass
 BUSY_FRACTION_BIG = 2     # 1/2 of the big-window class per pass
 
 
