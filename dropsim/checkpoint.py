@@ -1,10 +1,10 @@
 """Checkpoints: ``save`` and ``load`` a :class:`~dropsim.types.State`, atomically.
 
-Format (version 1): a NumPy ``.npz`` archive holding every leaf of the State pytree
+Format (version 2; version 1 had no ``windows`` leaf): a NumPy ``.npz`` archive holding every leaf of the State pytree
 under its key path (``particles.pos``, ``height``, ..., ``key``; a typed PRNG key
 is stored as its ``jax.random.key_data``), plus ``__header__``, UTF-8 JSON with
 
-* ``format``: "dropsim-checkpoint" and ``version``: 1;
+* ``format``: "dropsim-checkpoint" and ``version``: 2;
 * ``leaves``: name, dtype and shape of every leaf, in tree order;
 * ``key_impl``: the PRNG implementation of a typed key (None for raw key data,
   which is what ``dropsim.init`` stores);
@@ -42,7 +42,7 @@ from dropsim import state as _state
 from dropsim.types import Params, SimConfig, State
 
 FORMAT = "dropsim-checkpoint"
-VERSION = 1
+VERSION = 2  # 2: State.windows
 HEADER = "__header__"
 
 
