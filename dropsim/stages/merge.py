@@ -32,7 +32,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from dropsim.stages.heightmap import scratch_shape, window_classes
+from dropsim.stages.heightmap import _gather_rows, scratch_shape, window_classes
 from dropsim.types import Params, SimConfig, State
 
 
@@ -81,7 +81,10 @@ def _window_contacts(config: SimConfig, grid: jax.Array, slots: jax.Array,
   # The window and a one-cell rim, clamped into the grid like the window itself:
   # it still holds every cell the particle owns and their neighbours on the pane.
   corner = jnp.clip(origin - 1, 0, jnp.array([ws - rim, hs - rim], jnp.int32))
-  owner = jax.vmap(lambda o: jax.lax.dynamic_slice(grid, (o[1], o[0]), (rim, rim)))(corner)
+  # Read as m * rim rows of the flat grid (one gather element per row).
+  ys = corner[:, 1, None] + jnp.arange(rim, dtype=jnp.int32)[None, :]
+  starts = (ys * ws + corner[:, 0, None]).reshape(m * rim, 1)
+  owner = _gather_rows(grid.reshape(-1), starts, rim).reshape(m, rim, rim)
   busy = jnp.any((owner >= 0) & (owner != slots[:, None, None]), axis=(1, 2))
   part = BUSY_FRACTION_BIG if size == config.window else BUSY_FRACTION_SMALL
   k = min(m, max(1, -(-m // part)))
