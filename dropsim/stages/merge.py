@@ -66,13 +66,14 @@ def _contacts_of(config: SimConfig, owner: jax.Array, slots: jax.Array):
 
 
 def _window_contacts(config: SimConfig, grid: jax.Array, slots: jax.Array,
-                     origin: jax.Array, size: int):
+                     origin: jax.Array, size: int, alive: jax.Array):
   """Contacts of the particles ``slots`` whose windows (side ``size``) start at
   ``origin``: (m, max_contacts) int32 slots (``capacity`` if unused), overflow (m,).
 
-  Most windows hold no other particle's cell. Only those that do (``busy``) go
-  through the dilation and the reductions, a fixed number at a time in a while
-  loop (one trip in nearly every step): the others have no contact.
+  Most windows hold no other particle's cell. Only those of live particles that do
+  (``busy``) go through the dilation and the reductions, a fixed number at a time
+  in a while loop (one trip in nearly every step): the others have no contact.
+  (Dead slots' windows all sit in the pane's corner; they must not count.)
   """
   n = config.capacity
   m = slots.shape[0]
@@ -85,7 +86,7 @@ def _window_contacts(config: SimConfig, grid: jax.Array, slots: jax.Array,
   ys = corner[:, 1, None] + jnp.arange(rim, dtype=jnp.int32)[None, :]
   starts = (ys * ws + corner[:, 0, None]).reshape(m * rim, 1)
   owner = _gather_rows(grid.reshape(-1), starts, rim).reshape(m, rim, rim)
-  busy = jnp.any((owner >= 0) & (owner != slots[:, None, None]), axis=(1, 2))
+  busy = alive & jnp.any((owner >= 0) & (owner != slots[:, None, None]), axis=(1, 2))
   part = BUSY_FRACTION_BIG if size == config.window else BUSY_FRACTION_SMALL
   k = min(m, max(1, -(-m // part)))
   rank = jnp.cumsum(busy, dtype=jnp.int32) - 1
@@ -128,7 +129,8 @@ def find_contacts(config: SimConfig, params: Params, state: State):
   contacts = jnp.full((n, config.max_contacts), n, jnp.int32)
   overflow = jnp.zeros((n,), bool)
   for cls in window_classes(config, state.windows):
-    c, o = _window_contacts(config, grid, cls.slots, cls.origin, cls.size)
+    c, o = _window_contacts(config, grid, cls.slots, cls.origin, cls.size,
+                            p.alive[cls.slots])
     contacts = contacts.at[cls.slots].set(c, unique_indices=True)
     overflow = overflow.at[cls.slots].set(o, unique_indices=True)
   slot = jnp.arange(n, dtype=jnp.int32)
@@ -182,7 +184,7 @@ def relabel(ids: jax.Array, moved: jax.Array, new_slot: jax.Array) -> jax.Array:
   Skips the grid in steps where nothing moved. Up to ``REMAP_UNROLL`` moved slots
   (nearly every step) are relabelled by that many compare-and-selects in one fused
   pass; a table look-up per cell (a gather, 2-3x slower on XLA:CPU) is used beyond.
-  Under vmap the branches become selects and all run.
+  Under vmap each loop runs while any member needs it (the others keep their map).
   """
   n = moved.shape[0]
   k = min(REMAP_UNROLL, n)
