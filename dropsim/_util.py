@@ -19,7 +19,7 @@ AFFINITY = 100  # used once, by init
 def stage_key(key: jax.Array, step: jax.Array, stream: int) -> jax.Array:
   """The key of one random stage at one step: fold_in(fold_in(key, step), stream).
 
-  Bit for bit ``jax.random.fold_in`` twice (tests/test_stages.py checks it), computed
+  Bit for bit ``jax.random.fold_in`` twice (tests/test_random.py checks it), computed
   by ``fold_in`` below.
   """
   return fold_in(fold_in(key, step), stream)
