@@ -174,6 +174,20 @@ def write_png(path, frame) -> pathlib.Path:
   return path
 
 
+def show(path) -> None:
+  """Displays an image file inside Jupyter/IPython; elsewhere prints where it is.
+
+  For notebooks and scripts that write pictures (GIF or PNG) and want them seen.
+  """
+  try:
+    get_ipython  # noqa: F821 -- defined only inside IPython
+  except NameError:
+    print("wrote", path)
+    return
+  from IPython.display import Image, display
+  display(Image(filename=str(path)))
+
+
 def count_frames(path) -> int:
   """Number of frames in a video file (or PNG files in a frame folder)."""
   path = pathlib.Path(path)

@@ -39,17 +39,6 @@ OUT = pathlib.Path(os.environ.get("DROPSIM_NOTEBOOK_OUT", "dropsim-out/notebooks
 OUT.mkdir(parents=True, exist_ok=True)
 
 
-def show(path):
-  """Displays an image file inside Jupyter; elsewhere says where it is."""
-  try:
-    get_ipython  # noqa: F821 -- defined only inside IPython
-  except NameError:
-    print("wrote", path)
-    return
-  from IPython.display import Image, display
-  display(Image(filename=str(path)))
-
-
 size = 48 if SMALL else 128
 config = dropsim.SimConfig(height=size, width=size, capacity=64 if SMALL else 256)
 num_steps = 100 if SMALL else 600
@@ -175,5 +164,5 @@ else:
 # %%
 frames = jax.jit(jax.vmap(lambda h: dropsim.render(config, h)))(final.height)
 strip = np.concatenate(list(np.asarray(frames)), axis=1)
-show(media.write_png(OUT / "seeds.png", strip))
+media.show(media.write_png(OUT / "seeds.png", strip))
 assert strip.shape == (size, batch * size, 3)

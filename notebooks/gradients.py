@@ -50,17 +50,6 @@ OUT = pathlib.Path(os.environ.get("DROPSIM_NOTEBOOK_OUT", "dropsim-out/notebooks
 OUT.mkdir(parents=True, exist_ok=True)
 
 
-def show(path):
-  """Displays an image file inside Jupyter; elsewhere says where it is."""
-  try:
-    get_ipython  # noqa: F821 -- defined only inside IPython
-  except NameError:
-    print("wrote", path)
-    return
-  from IPython.display import Image, display
-  display(Image(filename=str(path)))
-
-
 COLOURS = ((31, 119, 180), (214, 39, 40), (44, 160, 44), (148, 103, 189))
 
 
@@ -266,10 +255,10 @@ for i in range(3):
         f"{float(jnp.exp(found[0][i])) * 1e6:6.2f} mg  {mass_error[i]:6.2%}   "
         f"{np.asarray(true_pos[i])}   {np.asarray(guess[1][i]).round(2)}   "
         f"{np.asarray(found[1][i]).round(3)}   {pos_error[i]:.3f} cells")
-show(media.write_png(OUT / "drops_loss.png", plot([coarse_losses + fine_losses[:1],
+media.show(media.write_png(OUT / "drops_loss.png", plot([coarse_losses + fine_losses[:1],
                                                    [np.nan] * steps + fine_losses])))
 print("loss per step, log scale: blurred only (blue), then with the sharp image (red)")
-show(media.write_png(OUT / "drops_images.png",
+media.show(media.write_png(OUT / "drops_images.png",
                      side_by_side([target, render_drops(*guess), render_drops(*found)])))
 print("target | first guess | recovered")
 
@@ -308,9 +297,9 @@ estimates = [float(jnp.exp(h[1])) for h in fit] + [gravity_found]
 print(f"gravity: first guess {first_guess} m/s^2, found {gravity_found:.3f} m/s^2, "
       f"true {true_gravity} m/s^2 (error {gravity_error:.2%})")
 print(f"trajectory loss {path_losses[0]:.2e} -> {path_losses[-1]:.2e} cells^2")
-show(media.write_png(OUT / "gravity_loss.png", plot([path_losses])))
+media.show(media.write_png(OUT / "gravity_loss.png", plot([path_losses])))
 print("trajectory loss per step (log scale)")
-show(media.write_png(OUT / "gravity_estimate.png",
+media.show(media.write_png(OUT / "gravity_estimate.png",
                      plot([estimates, [true_gravity] * len(estimates)], log=False)))
 print("gravity estimate per step (blue) and the true value (red)")
 

@@ -38,17 +38,6 @@ SMALL = os.environ.get("DROPSIM_NOTEBOOK_SMALL") == "1"
 OUT = pathlib.Path(os.environ.get("DROPSIM_NOTEBOOK_OUT", "dropsim-out/notebooks")) / "quickstart"
 OUT.mkdir(parents=True, exist_ok=True)
 
-
-def show(path):
-  """Displays an image file inside Jupyter; elsewhere says where it is."""
-  try:
-    get_ipython  # noqa: F821 -- defined only inside IPython
-  except NameError:
-    print("wrote", path)
-    return
-  from IPython.display import Image, display
-  display(Image(filename=str(path)))
-
 # %% [markdown]
 # ## Three kinds of data
 #
@@ -126,7 +115,7 @@ with media.open_video(video_path, "gif", fps=25) as video:
     live.append(live_now)
     video.append(np.asarray(render_frame(state.height)))
 live = np.concatenate(live)
-show(video_path)
+media.show(video_path)
 
 num_steps = steps_per_frame * num_frames
 ledger, stats = state.ledger, state.stats
@@ -150,9 +139,9 @@ assert media.count_frames(video_path) == num_frames
 
 # %%
 frame = render_frame(state.height)
-show(media.write_png(OUT / "final.png", frame))
+media.show(media.write_png(OUT / "final.png", frame))
 normals = dropsim.normal_map(config, state.height)  # (H, W, 3) unit vectors
-show(media.write_png(OUT / "normals.png", (normals + 1.0) / 2.0))
+media.show(media.write_png(OUT / "normals.png", (normals + 1.0) / 2.0))
 
 assert frame.shape == (size * scale, size * scale, 3)
 assert 0.0 <= float(frame.min()) and float(frame.max()) <= 1.0
