@@ -17,6 +17,15 @@ from dropsim import metrics
 run = jax.jit(dropsim.rollout, static_argnums=(0, 3, 4))
 
 
+def advance(config, params, state, steps, chunk):
+  """``steps`` steps as ``steps / chunk`` rollouts of ``chunk``: the same steps in
+  the same order, and one compile per config and chunk however many steps."""
+  assert steps % chunk == 0, (steps, chunk)
+  for _ in range(steps // chunk):
+    state, _ = run(config, params, state, chunk, None)
+  return state
+
+
 def one_drop(config, params, x, y, mass, seed=0):
   state = dropsim.init(config, params, jax.random.key(seed))
   return dropsim.add_drops(config, state, [[x, y]], [mass])
@@ -40,9 +49,10 @@ def test_trail_behind_a_200_mg_drop_is_no_wider_than_the_drop_and_dries():
   film0 = int(jnp.sum((state.height > 0) & (state.ids < 0)))
   assert film0 > 200
   # Let it run off the pane, then its film is gone within 5 s (droplets stay).
+  # (In 5-step rollouts, as above: one compile.)
   while bool(state.particles.alive[0]):
-    state, _ = run(config, params, state, 20, None)
-  state, _ = run(config, params, state, 1000, None)  # 5 s
+    state = advance(config, params, state, 20, 5)
+  state = advance(config, params, state, 1000, 5)  # 5 s
   assert int(jnp.sum((state.height > 0) & (state.ids < 0))) == 0
   assert int(metrics.drop_count(state, residual=True)) == int(state.stats.residuals)
 
@@ -56,7 +66,7 @@ def terminal_speed(mass, dt=0.005, cell=1e-3):
   params = dropsim.Params(spawn_rate=0.0, beta=0.0, dt=dt)
   state = one_drop(config, params, 16.0 * scale, 6.0 * scale, mass)
   steps = int(round(0.5 / dt))
-  final, _ = run(config, params, state, steps, None)
+  final = advance(config, params, state, steps, 100)  # dt is a Param: one compile per cell
   assert bool(final.particles.alive[0]) and int(final.stats.speed_limited) == 0
   return float(jnp.linalg.norm(final.particles.vel[0])) * cell
 
