@@ -1,10 +1,6 @@
 """Shared test set-up: strict dtype promotion, small configs, keys, a bound on the
-memory maps that compiled executables hold, one compilation cache for the whole run
-and the order in which the test files are handed to the workers."""
-
-import os
-import shutil
-import tempfile
+memory maps that compiled executables hold, and the order in which the test files
+are handed to the workers."""
 
 import jax
 import pytest
@@ -12,39 +8,6 @@ import pytest
 import dropsim
 
 jax.config.update("jax_numpy_dtype_promotion", "strict")
-
-# --- One persistent compilation cache per run --------------------------------------
-# Most of the suite's time is XLA compiles, and the same programs are compiled again
-# and again: by each xdist worker that runs a file with the default scenario, after
-# every jax.clear_caches() below, and by every subprocess (the notebooks, the wheel
-# install, `python -m dropsim`). One on-disk cache for the run (JAX stores and loads
-# XLA:CPU executables too) turns each of those into a load. The controller makes it
-# and hands it on by the environment, which the workers and every subprocess
-# inherit; it is removed at the end. A JAX_COMPILATION_CACHE_DIR already set is used
-# as it is and kept (to reuse one across runs). The compile-counting tests
-# (test_eager) still see every compile: jax reports a cache hit as a backend compile.
-_CACHE_ENV = "JAX_COMPILATION_CACHE_DIR"
-_cache = {"dir": None, "owned": False}
-
-
-def pytest_configure(config):
-  if not os.environ.get(_CACHE_ENV):
-    os.environ[_CACHE_ENV] = tempfile.mkdtemp(prefix="dropsim-jax-cache-")
-    _cache["owned"] = True
-  _cache["dir"] = os.environ[_CACHE_ENV]
-  # Every program, however small or quick to compile (JAX's defaults skip those
-  # under 1 s), in this process and in the subprocesses.
-  os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
-  os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
-  jax.config.update("jax_compilation_cache_dir", _cache["dir"])
-  jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
-  jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-
-
-def pytest_unconfigure(config):
-  if _cache["owned"]:  # the process that made it: the controller, or a run without -n
-    shutil.rmtree(_cache["dir"], ignore_errors=True)
-
 
 # --- Longest files first -----------------------------------------------------------
 # xdist (--dist loadfile) hands whole files to the workers in collection order, each
