@@ -51,7 +51,9 @@ def test_a_heavy_drop_runs_along_the_gravity_angle(degrees):
   a = math.radians(degrees)
   params = dropsim.Params(spawn_rate=0.0, beta=0.0, gravity_angle=a, affinity_correlation=0.0)
   start = (100 - 45 * math.sin(a), 100 - 45 * math.cos(a))
-  d, alive = release(params, start)
+  # The first 160 steps of a 200-step release: the inclined pane's rollout program
+  # (below), one compile fewer.
+  d, alive = (x[:160] for x in release(params, start, steps=200))
   dist_cm = np.hypot(d[:, 0], d[:, 1]) * 0.2
   assert dist_cm.max() >= 20.0 and alive[np.argmax(dist_cm >= 20.0)]
   i = np.argmax(dist_cm >= 20.0)

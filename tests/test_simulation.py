@@ -38,10 +38,16 @@ def test_mass_ledger_balances_after_every_step(capacity):
   chex.assert_tree_all_finite(final)
 
 
+def run_200(state):
+  """200 steps as two rollouts of 100 (the length the vmap test below compiles too;
+  chunks equal one straight rollout bit for bit, test_chunked_rollout_...)."""
+  return rollout(CONFIG, RAIN, rollout(CONFIG, RAIN, state, 100, None)[0], 100, None)[0]
+
+
 def test_same_key_same_run_bit_for_bit_and_different_keys_differ():
-  a = rollout(CONFIG, RAIN, dry_state(CONFIG, RAIN, seed=1), 200, None)[0]
-  b = rollout(CONFIG, RAIN, dry_state(CONFIG, RAIN, seed=1), 200, None)[0]
-  c = rollout(CONFIG, RAIN, dry_state(CONFIG, RAIN, seed=2), 200, None)[0]
+  a = run_200(dry_state(CONFIG, RAIN, seed=1))
+  b = run_200(dry_state(CONFIG, RAIN, seed=1))
+  c = run_200(dry_state(CONFIG, RAIN, seed=2))
   chex.assert_trees_all_equal(a, b)
   assert not np.array_equal(np.asarray(a.height), np.asarray(c.height))
   assert not np.array_equal(np.asarray(a.affinity), np.asarray(c.affinity))
@@ -49,14 +55,14 @@ def test_same_key_same_run_bit_for_bit_and_different_keys_differ():
 
 def test_chunked_rollout_equals_straight_rollout():
   s0 = dropsim.add_drops(CONFIG, dry_state(CONFIG, RAIN, seed=3), [[20.0, 4.0]], [1e-3])
-  # Two compiled lengths only: 60 straight, and 30 + 30.
-  straight = rollout(CONFIG, RAIN, s0, 60, None)[0]
-  part = rollout(CONFIG, RAIN, s0, 30, None)[0]
-  chunked = rollout(CONFIG, RAIN, part, 30, None)[0]
+  # Two compiled lengths only: 100 straight (as in the tests around it), and 50 + 50.
+  straight = rollout(CONFIG, RAIN, s0, 100, None)[0]
+  part = rollout(CONFIG, RAIN, s0, 50, None)[0]
+  chunked = rollout(CONFIG, RAIN, part, 50, None)[0]
   chex.assert_trees_all_equal(straight, chunked)
-  stepped = rollout(CONFIG, RAIN, s0, 30, None)[0]
+  stepped = rollout(CONFIG, RAIN, s0, 50, None)[0]
   step = jax.jit(dropsim.step, static_argnums=0)
-  for _ in range(30):
+  for _ in range(50):
     stepped = step(CONFIG, RAIN, stepped)
   chex.assert_trees_all_equal(straight, stepped)
 
