@@ -228,8 +228,10 @@ def test_a_nan_height_wins_no_cell(params, monkeypatch):
   config = dropsim.SimConfig(height=32, width=32, capacity=8)
   state = dropsim.add_drops(config, dry_state(config, params), [[12.0, 16.0], [15.0, 16.0]],
                             [3e-5, 1e-4])
-  plan = heightmap.plan_windows(config, params, state.particles)
-  clean = heightmap.stamp(config, plan)
+  # Jitted (one compile each) rather than run op by op; each through a lambda of its
+  # own, so that the second one is traced anew and sees the poisoned window_heights.
+  plan = jax.jit(lambda p: heightmap.plan_windows(config, params, p))(state.particles)
+  clean = jax.jit(lambda plan: heightmap.stamp(config, plan))(plan)
   # window_heights gets the caps' sphere radii R = a / sin(theta).
   heavy = float(drop_radius(config, params, jnp.float32(1e-4), jnp.int32(1))) / float(
       jnp.sin(params.contact_angle))
@@ -242,7 +244,7 @@ def test_a_nan_height_wins_no_cell(params, monkeypatch):
     return jnp.where(mine & (h > 0), jnp.nan, jnp.where(mine & (h == 0), jnp.inf, h))
 
   monkeypatch.setattr(heightmap, "window_heights", poisoned)
-  heights, ids, _ = heightmap.stamp(config, plan)
+  heights, ids, _ = jax.jit(lambda plan: heightmap.stamp(config, plan))(plan)
   heights, ids = np.asarray(heights), np.asarray(ids)
   assert np.all(np.isfinite(heights))
   assert not np.any(ids == 1)  # the poisoned drop owns no cell
