@@ -88,6 +88,47 @@ def safe_norm(v: jax.Array) -> jax.Array:
   return safe_sqrt(jnp.sum(v * v, axis=-1))
 
 
+PREFIX_BLOCK = 32  # entries summed per block by ``prefix_sum``
+
+
+def prefix_sum(x: jax.Array) -> jax.Array:
+  """Inclusive prefix sums along axis 0: (n,) or (n, k) ints or bools -> int32.
+
+  ``jnp.cumsum(x, axis=0)``, exactly, in fewer XLA:CPU kernels (``xla_cpu``:
+  ``blocked_prefix_sums``): the sums within blocks of ``PREFIX_BLOCK`` entries as
+  one masked reduction, plus the prefix sums of the block totals (recursively).
+  """
+  if jnp.issubdtype(x.dtype, jnp.floating):
+    raise TypeError(f"prefix_sum: integer or bool entries only, got {x.dtype}")
+  x = x.astype(jnp.int32)
+  if not xla_cpu.ACTIVE.blocked_prefix_sums:
+    return jnp.cumsum(x, axis=0, dtype=jnp.int32)
+  n, rest = x.shape[0], x.shape[1:]
+  b = max(1, min(n, PREFIX_BLOCK))
+  a = -(-n // b)
+  ones = (1,) * len(rest)
+  y = jnp.pad(x, ((0, a * b - n),) + ((0, 0),) * len(rest)).reshape((a, b) + rest)
+  upto = (jnp.arange(b)[:, None] <= jnp.arange(b)[None, :]).reshape((1, b, b) + ones)
+  sums = jnp.sum(jnp.where(upto, y[:, :, None], 0), axis=1)  # (a, b, ...) within blocks
+  if a > 1:
+    totals = sums[:, -1]
+    sums = sums + (prefix_sum(totals) - totals)[:, None]  # the blocks before
+  return sums.reshape((a * b,) + rest)[:n]
+
+
+def first_true(mask: jax.Array, size: int, fill: int) -> jax.Array:
+  """(size,) int32: the indices of the first ``size`` True entries of the 1-D
+  ``mask`` in order, then ``fill``; ``jnp.nonzero(mask, size=size,
+  fill_value=fill)[0]`` through ``prefix_sum``."""
+  if not xla_cpu.ACTIVE.blocked_prefix_sums:
+    return jnp.nonzero(mask, size=size, fill_value=fill)[0].astype(jnp.int32)
+  n = mask.shape[0]
+  rank = prefix_sum(mask) - 1
+  at = jnp.where(mask & (rank < size), rank, size)
+  return jnp.full((size,), fill, jnp.int32).at[at].set(
+      jnp.arange(n, dtype=jnp.int32), mode="drop", unique_indices=True)
+
+
 def allocate_slots(alive: jax.Array, want: jax.Array) -> tuple[jax.Array, jax.Array]:
   """Assigns free particle slots to requests, in request order.
 
@@ -101,9 +142,9 @@ def allocate_slots(alive: jax.Array, want: jax.Array) -> tuple[jax.Array, jax.Ar
     granted: (n,) bool, want and a free slot was left for it.
   """
   capacity = alive.shape[0]
-  free = jnp.nonzero(~alive, size=capacity, fill_value=capacity)[0]
+  free = first_true(~alive, capacity, capacity)
   num_free = jnp.sum(~alive)
-  rank = jnp.cumsum(want.astype(jnp.int32)) - 1
+  rank = prefix_sum(want) - 1
   granted = want & (rank < num_free)
   slot = jnp.where(granted, free[jnp.clip(rank, 0, capacity - 1)], capacity)
   return slot.astype(jnp.int32), granted

@@ -39,7 +39,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from dropsim import xla_cpu
+from dropsim import _util, xla_cpu
 from dropsim.types import SimConfig, Windows
 
 
@@ -120,10 +120,13 @@ def assign(config: SimConfig, alive: jax.Array, need: jax.Array,
       cell the particle stamps. centre: (n, 2) float32 cells, the window centres.
 
   Returns:
-    :class:`~dropsim.types.Windows`. Particles are ranked by the smallest class
-    that fits them, biggest first and in slot order within a class (dead slots
-    last); class j of ``config.window_layout`` takes the next ``count_j`` of them.
-    Those whose class is smaller than they need are listed in ``spill``.
+    :class:`~dropsim.types.Windows`. Live particles are ranked by the smallest
+    class that fits them, biggest first and in slot order within a class, and the
+    dead slots after them (in slot order; with two classes, those the big class
+    has room for beyond the particles that need it come right after those); class j
+    of ``config.window_layout`` takes the next ``count_j`` of them, so each class
+    lists its live particles first. Those whose class is smaller than they need
+    are listed in ``spill``.
   """
   n = config.capacity
   layout = config.window_layout
@@ -133,13 +136,25 @@ def assign(config: SimConfig, alive: jax.Array, need: jax.Array,
   need_class = jnp.full((n,), len(layout) - 1, jnp.int32)
   for j in range(len(layout) - 1):
     need_class = need_class - (alive & (need > reach(sizes[j + 1]))).astype(jnp.int32)
-  # A stable partition by need_class, as cumsums and one scatter (a sort of the
-  # capacity cost ~0.1 ms on these CPUs).
-  onehot = (need_class[:, None] == jnp.arange(len(layout), dtype=jnp.int32)[None, :])
-  running = jnp.cumsum(onehot.astype(jnp.int32), axis=0)
+  # A stable partition into groups, as cumsums and one scatter (a sort of the
+  # capacity cost ~0.1 ms on these CPUs): the live particles by need_class, then
+  # the dead slots, so that every class lists its live particles first and
+  # ``for_each_live_chunk`` stops there. Where fewer particles need the big class
+  # than it has windows, dead slots fill it before particles that need a smaller
+  # class: those keep their small windows, and the big class's loop stops at the
+  # particles that need it.
+  group = jnp.where(alive, need_class, len(layout))
+  onehot = (group[:, None] == jnp.arange(len(layout) + 1, dtype=jnp.int32)[None, :])
+  running = _util.prefix_sum(onehot)
   counts = running[-1]
-  first = jnp.cumsum(counts) - counts
-  rank = first[need_class] + jnp.sum(jnp.where(onehot, running, 0), axis=1) - 1
+  first = _util.prefix_sum(counts) - counts
+  within = jnp.sum(jnp.where(onehot, running, 0), axis=1) - 1
+  rank = first[group] + within
+  if len(layout) == 2:
+    free = jnp.clip(layout[0][1] - counts[0], 0, counts[2])
+    filler = ~alive & (within < free)  # the first `free` dead slots
+    rank = jnp.where(filler, counts[0] + within,
+                     jnp.where(alive & (group == 1), rank + free, rank))
   slots = jnp.zeros((n,), jnp.int32).at[rank].set(jnp.arange(n, dtype=jnp.int32),
                                                   unique_indices=True)
   corners, spills = [], []
@@ -150,7 +165,7 @@ def assign(config: SimConfig, alive: jax.Array, need: jax.Array,
     spills.append(need_class[cls] < j)
     start += count
   spilled = jnp.concatenate(spills)
-  spill_rank = jnp.where(spilled, jnp.cumsum(spilled, dtype=jnp.int32) - 1, n)
+  spill_rank = jnp.where(spilled, _util.prefix_sum(spilled) - 1, n)
   spill = jnp.full((n,), n, jnp.int32).at[spill_rank].set(slots, mode="drop",
                                                          unique_indices=True)
   spill_origin = origin(config, centre[jnp.minimum(spill, n - 1)], config.window)
@@ -166,6 +181,47 @@ def classes(config: SimConfig, windows: Windows) -> tuple[WindowClass, ...]:
                            windows.origin[start:start + count], size))
     start += count
   return tuple(out)
+
+
+LIVE_CHUNK = 64  # most windows per trip of ``for_each_live_chunk``
+
+
+def live_chunk(count: int) -> int:
+  """Rows per trip for a class of ``count`` windows: at most ``LIVE_CHUNK``, in
+  trips of equal size (72 windows: 2 x 36, not 64 + 64)."""
+  trips = -(-count // LIVE_CHUNK)
+  return -(-count // trips)
+
+
+def for_each_live_chunk(cls: WindowClass, alive: jax.Array, body, carry):
+  """``carry = body(chunk, start, carry)`` over the rows of ``cls`` up to its last live
+  particle (``alive``: (capacity,) bool), ``live_chunk(m)`` rows at a time, as
+  ``WindowClass`` slices (rows ``start`` on) in a while loop: the cost of stamping and of reading
+  windows follows the live particles, not the capacity (``assign`` lists each
+  class's live particles first; a class in another order is still covered up to
+  its last live row). The last trip's slice is clamped to end at the class's last
+  row, so it may repeat rows of the one before: ``body`` must be idempotent per
+  row (a scatter-max, or a set of values that depend on the row only). A class
+  of at most ``LIVE_CHUNK`` rows is one static call of ``body`` on all of them,
+  without a loop (fewer kernels; a small class costs little). Not
+  reverse-differentiable: callers stop gradients."""
+  m = cls.slots.shape[0]
+  if m <= LIVE_CHUNK:
+    return body(cls, jnp.int32(0), carry)
+  k = live_chunk(m)
+  rows = jnp.arange(1, m + 1, dtype=jnp.int32)
+  extent = jnp.max(jnp.where(alive[cls.slots], rows, 0))  # rows to cover
+
+  def trip(c):
+    t, carry = c
+    start = jnp.minimum(t * k, m - k)
+    chunk = WindowClass(jax.lax.dynamic_slice(cls.slots, (start,), (k,)),
+                        jax.lax.dynamic_slice(cls.origin, (start, 0), (k, 2)),
+                        cls.size, None if cls.valid is None else
+                        jax.lax.dynamic_slice(cls.valid, (start,), (k,)))
+    return t + 1, body(chunk, start, carry)
+
+  return jax.lax.while_loop(lambda c: c[0] * k < extent, trip, (jnp.int32(0), carry))[1]
 
 
 def for_each_spill_chunk(config: SimConfig, windows: Windows, body, carry):
@@ -283,7 +339,7 @@ def relabel(ids: jax.Array, moved: jax.Array, new_slot: jax.Array) -> jax.Array:
   """
   n = moved.shape[0]
   k = min(REMAP_UNROLL, n)
-  which = jnp.nonzero(moved, size=k, fill_value=n)[0]
+  which = _util.first_true(moved, k, n)
   target = new_slot.at[which].get(mode="fill", fill_value=-1)
 
   def few(ids):

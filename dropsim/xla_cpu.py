@@ -33,8 +33,17 @@ so a GPU run can measure without them:
   ``vmap`` over environment maps the conditional becomes a select and the pass may
   run twice. Off: the function inline.
 
+``blocked_prefix_sums``
+  XLA:CPU lowers a cumulative sum over the particles (``jnp.cumsum``, and the one
+  inside ``jnp.nonzero``) to a blocked reduce-window in about 6 kernels; the step
+  ranks particles with ~10 of them (window classes, busy windows, free slots, the
+  slots merging moved). :func:`dropsim._util.prefix_sum` writes the same sums as
+  two masked reductions (within blocks of 32, and over the block totals): 3
+  kernels, 3.3-3.8 against 7.0 us for 576 ints (``benchmarks/README.md``,
+  "Kernels"). Exact (integers). Off: ``jnp.cumsum`` and ``jnp.nonzero``.
+
 Switches: the environment variable ``DROPSIM_XLA_CPU_WORKAROUNDS=0`` (read at
-import) turns all four off; :func:`configure` sets them one by one in a running
+import) turns them all off; :func:`configure` sets them one by one in a running
 process. They are read when a function is traced, so :func:`configure` clears
 jax's caches: later calls retrace with the new setting.
 """
@@ -53,6 +62,7 @@ class Workarounds:
   computed_once: bool = True
   one_trip_loops: bool = True
   own_kernel: bool = True
+  blocked_prefix_sums: bool = True
 
 
 def _from_environment() -> Workarounds:
@@ -60,7 +70,7 @@ def _from_environment() -> Workarounds:
   if value not in ("0", "1", "false", "true", "off", "on"):
     raise ValueError(f"DROPSIM_XLA_CPU_WORKAROUNDS={value!r}: use 1 (on) or 0 (off)")
   on = value in ("1", "true", "on")
-  return Workarounds(on, on, on, on)
+  return Workarounds(on, on, on, on, on)
 
 
 ACTIVE = _from_environment()
@@ -68,7 +78,7 @@ ACTIVE = _from_environment()
 
 def configure(**flags: bool) -> Workarounds:
   """Sets workarounds by name (``unrolled_threefry``, ``computed_once``,
-  ``one_trip_loops``, ``own_kernel``) and clears jax's caches so that the next calls retrace.
+  ``one_trip_loops``, ``own_kernel``, ``blocked_prefix_sums``) and clears jax's caches so that the next calls retrace.
   Returns the settings before the change (pass them back to restore)."""
   names = {f.name for f in dataclasses.fields(Workarounds)}
   unknown = sorted(set(flags) - names)

@@ -2,6 +2,7 @@
 same with each of them off, and each switch really changes the program."""
 
 import collections
+import dataclasses
 import hashlib
 
 import jax
@@ -34,7 +35,7 @@ def primitives(flags):
     jaxpr = jax.make_jaxpr(lambda s: dropsim.step(CONFIG, PARAMS, s))(
         dropsim.init(CONFIG, PARAMS, jax.random.key(0)))
   finally:
-    xla_cpu.configure(**dataclasses_asdict(before))
+    xla_cpu.configure(**dataclasses.asdict(before))
   names = collections.Counter()
 
   def walk(jx):
@@ -46,23 +47,19 @@ def primitives(flags):
   return names
 
 
-def dataclasses_asdict(w):
-  import dataclasses
-  return dataclasses.asdict(w)
-
-
 def test_a_run_is_bit_identical_without_the_workarounds():
-  """All three off at once (one compile more, not three): every leaf of a rain run
+  """All off at once (one compile more, not one per switch): every leaf of a rain run
   with merges is the same bytes."""
   reference, state = run_digest()
   assert int(state.stats.merges) > 0 and int(dropsim.live_count(state)) > 5
   before = xla_cpu.configure(unrolled_threefry=False, computed_once=False,
-                             one_trip_loops=False, own_kernel=False)
+                             one_trip_loops=False, own_kernel=False,
+                             blocked_prefix_sums=False)
   try:
     assert not any(xla_cpu.settings().values())
     digest, _ = run_digest()
   finally:
-    xla_cpu.configure(**dataclasses_asdict(before))
+    xla_cpu.configure(**dataclasses.asdict(before))
   assert all(xla_cpu.settings().values())
   assert digest == reference
 
@@ -77,6 +74,25 @@ def test_each_switch_changes_the_program():
   assert "cond" in primitives({**on, "one_trip_loops": False})
   # computed_once is a max-reduction over (words, 0), one per random draw
   assert primitives({**on, "computed_once": False})["reduce_max"] < base["reduce_max"]
+  # the particle rankings' cumsums (the float one over a drop's hemispheres stays)
+  assert primitives({**on, "blocked_prefix_sums": False})["cumsum"] >= base["cumsum"] + 5
+
+
+@pytest.mark.parametrize("shape", [(1,), (5,), (32,), (33,), (576,), (1025,), (70, 3)])
+def test_blocked_prefix_sums_equal_numpy_cumsum_and_nonzero(shape):
+  from dropsim import _util
+  rng = np.random.default_rng(shape[0])
+  x = rng.integers(0, 3, shape).astype(np.int32)
+  np.testing.assert_array_equal(np.asarray(_util.prefix_sum(jax.numpy.asarray(x))),
+                                np.cumsum(x, axis=0))
+  if len(shape) == 1:
+    mask = x > 0
+    for size in (1, max(1, shape[0] // 3), shape[0]):
+      want = np.full(size, -7)
+      hits = np.nonzero(mask)[0][:size]
+      want[:len(hits)] = hits
+      got = _util.first_true(jax.numpy.asarray(mask), size, -7)
+      np.testing.assert_array_equal(np.asarray(got), want)
 
 
 def test_unknown_or_non_bool_switches_are_refused():
@@ -102,7 +118,7 @@ def test_a_frame_is_the_same_without_own_kernel():
   try:
     off, conds_off = frame_and_conds()
   finally:
-    xla_cpu.configure(**dataclasses_asdict(before))
+    xla_cpu.configure(**dataclasses.asdict(before))
   assert conds_on == conds_off + 1
   assert np.ptp(on) > 0.1  # drops are drawn
   np.testing.assert_allclose(on, off, atol=1e-5)

@@ -231,20 +231,36 @@ def _decode_heights_jvp(mask, primals, tangents):
   return out, dh
 
 
-def _window_keys(config: SimConfig, plan: WindowPlan, cls: windows.WindowClass,
-                 residual: jax.Array):
+class _Rows(NamedTuple):
+  """Per-window inputs of ``window_heights`` for one batch of windows (m rows)."""
+  start: jax.Array    # (m, k, 2)
+  end: jax.Array      # (m, k, 2)
+  sphere: jax.Array   # (m, k)
+  depth: jax.Array    # (m,)
+  low: jax.Array      # (m,) int32 low key bits: slot << 1 | residual flag
+  origin: jax.Array   # (m, 2) int32
+  metric: jax.Array | None = None  # (m, 3)
+
+
+def _rows_of(plan: WindowPlan, cls: windows.WindowClass, residual: jax.Array) -> _Rows:
+  """The plan's inputs for the windows of ``cls``, gathered by slot."""
+  g = lambda x: None if x is None else x[cls.slots]
+  return _Rows(g(plan.start), g(plan.end), g(plan.sphere), g(plan.depth),
+               (cls.slots << 1) | residual[cls.slots].astype(jnp.int32), cls.origin,
+               g(plan.metric))
+
+
+def _window_keys(config: SimConfig, rows: _Rows, size: int, valid=None):
   """Stamp heights (m * s, s) and packed keys (m * s, s) of one batch of windows."""
-  m, s = cls.slots.shape[0], cls.size
-  stretch = {} if plan.metric is None else {"metric": plan.metric[cls.slots]}
-  h_win = window_heights(plan.start[cls.slots], plan.end[cls.slots],
-                         plan.sphere[cls.slots], cls.origin, s, plan.depth[cls.slots],
+  m, s = rows.low.shape[0], size
+  stretch = {} if rows.metric is None else {"metric": rows.metric}
+  h_win = window_heights(rows.start, rows.end, rows.sphere, rows.origin, s, rows.depth,
                          **stretch)
   bits = _quantise_bits(config, jax.lax.stop_gradient(h_win))
-  low = (cls.slots << 1) | residual[cls.slots].astype(jnp.int32)
   on = bits > 0
-  if cls.valid is not None:
-    on = on & cls.valid[:, None, None]
-  keys = jnp.where(on, bits | low[:, None, None], 0).reshape(m * s, s)
+  if valid is not None:
+    on = on & valid[:, None, None]
+  keys = jnp.where(on, bits | rows.low[:, None, None], 0).reshape(m * s, s)
   return h_win.reshape(m * s, s), keys
 
 
@@ -271,22 +287,41 @@ def stamp(config: SimConfig, plan: WindowPlan, residual: jax.Array | None = None
     residual = jnp.zeros(plan.radii.shape[:1], bool)
   # Keys of stamped cells are > 0 (positive height bits), so the empty grid is 0.
   key_grid = jnp.zeros((hs, ws), jnp.int32)
+  still = jax.tree.map(jax.lax.stop_gradient, plan)
+
+  def scatter(grid, rows, size, valid=None):
+    _, keys = _window_keys(config, rows, size, valid)
+    return _scatter_rows(jax.lax.scatter_max, grid,
+                         windows.row_starts(config, rows.origin, size), keys)
+
+  # A class of more than ``windows.LIVE_CHUNK`` windows is stamped up to its last
+  # live particle, a chunk at a time (``windows.for_each_live_chunk``: the cost
+  # follows the live count, not the capacity); its heights and keys computed here
+  # as one batch feed only the JVP of ``_decode_heights``, and without
+  # differentiation XLA drops them. A smaller class is stamped from them at once.
   rows, starts, keyss = [], [], []
   for cls in windows.classes(config, plan.windows):
-    h_rows, keys = _window_keys(config, plan, cls, residual)
+    h_rows, keys = _window_keys(config, _rows_of(plan, cls, residual), cls.size)
     row_start = windows.row_starts(config, cls.origin, cls.size)
-    key_grid = _scatter_rows(jax.lax.scatter_max, key_grid, row_start, keys)
+    if cls.slots.shape[0] <= windows.LIVE_CHUNK:
+      key_grid = _scatter_rows(jax.lax.scatter_max, key_grid, row_start, keys)
+    else:
+      inputs = _rows_of(still, cls, residual)
+
+      def chunk(part, start, grid, inputs=inputs, size=cls.size):
+        k = part.slots.shape[0]
+        sliced = jax.tree.map(
+            lambda x: jax.lax.dynamic_slice_in_dim(x, start, k, axis=0), inputs)
+        return scatter(grid, sliced, size)
+
+      key_grid = windows.for_each_live_chunk(cls, plan.radii[:, 0] > 0, chunk, key_grid)
     rows.append(h_rows)
     starts.append(row_start)
     keyss.append(keys)
-  still = jax.tree.map(jax.lax.stop_gradient, plan)
-
-  def spilled(cls, grid):
-    _, keys = _window_keys(config, still, cls, residual)
-    return _scatter_rows(jax.lax.scatter_max, grid,
-                         windows.row_starts(config, cls.origin, cls.size), keys)
-
-  key_grid = windows.for_each_spill_chunk(config, plan.windows, spilled, key_grid)
+  key_grid = windows.for_each_spill_chunk(
+      config, plan.windows,
+      lambda cls, grid: scatter(grid, _rows_of(still, cls, residual), cls.size, cls.valid),
+      key_grid)
   key_grid = windows.fold(config, key_grid)  # wrap_x: the seam's margin, max rule
   heights = _decode_heights(mask, tuple(rows), key_grid, tuple(starts), tuple(keyss))
   crop = lambda g: g[:config.height, :config.width]

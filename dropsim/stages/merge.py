@@ -32,7 +32,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from dropsim import drive, periodic, windows
+from dropsim import _util, drive, periodic, windows
 from dropsim.windows import relabel
 from dropsim.windows import gather_rows as _gather_rows, scratch_shape
 from dropsim.types import Params, SimConfig, State
@@ -86,7 +86,8 @@ def _owner_windows(config: SimConfig, grid: jax.Array, origin: jax.Array, size: 
 def _window_contacts(config: SimConfig, grid: jax.Array, slots: jax.Array,
                      origin: jax.Array, size: int, alive: jax.Array):
   """Contacts of the particles ``slots`` whose windows (side ``size``) start at
-  ``origin``: (m, max_contacts) int32 slots (``capacity`` if unused), overflow (m,).
+  ``origin`` (``alive``: (capacity,) bool): (m, max_contacts) int32 slots
+  (``capacity`` if unused), overflow (m,).
 
   Most windows hold no other particle's cell. Only those of live particles that do
   (``busy``) go through the dilation and the reductions, a fixed number at a time
@@ -95,11 +96,20 @@ def _window_contacts(config: SimConfig, grid: jax.Array, slots: jax.Array,
   """
   n = config.capacity
   m = slots.shape[0]
-  owner = _owner_windows(config, grid, origin, size)
-  busy = alive & jnp.any((owner >= 0) & (owner != slots[:, None, None]), axis=(1, 2))
+
+  def is_busy(part, start, busy):
+    owner = _owner_windows(config, grid, part.origin, size)
+    b = alive[part.slots] & jnp.any((owner >= 0) & (owner != part.slots[:, None, None]),
+                                    axis=(1, 2))
+    return jax.lax.dynamic_update_slice_in_dim(busy, b, start, axis=0)
+
+  # Read up to the class's last live particle, a chunk at a time (the cost
+  # follows the live count, not the capacity).
+  busy = windows.for_each_live_chunk(windows.WindowClass(slots, origin, size), alive,
+                                     is_busy, jnp.zeros((m,), bool))
   part = BUSY_FRACTION_BIG if size == config.window else BUSY_FRACTION_SMALL
   k = min(m, max(1, -(-m // part)))
-  rank = jnp.cumsum(busy, dtype=jnp.int32) - 1
+  rank = _util.prefix_sum(busy) - 1
   num_busy = jnp.sum(busy, dtype=jnp.int32)
 
   def body(carry):
@@ -110,7 +120,7 @@ def _window_contacts(config: SimConfig, grid: jax.Array, slots: jax.Array,
     col = jnp.minimum(slot_of, m - 1)
     # (rim, rim, k): particles on the minor axis, so the shifts and the reductions
     # vectorise over particles.
-    chunk = jnp.transpose(owner[col], (1, 2, 0))
+    chunk = jnp.transpose(_owner_windows(config, grid, origin[col], size), (1, 2, 0))
     c, o = _contacts_of(config, chunk, jnp.where(slot_of < m, slots[col], -2))
     contacts = contacts.at[slot_of].set(c, mode="drop", unique_indices=True)
     overflow = overflow.at[slot_of].set(o, mode="drop", unique_indices=True)
@@ -145,8 +155,7 @@ def find_contacts(config: SimConfig, params: Params, state: State):
   contacts = jnp.full((n, config.max_contacts), n, jnp.int32)
   overflow = jnp.zeros((n,), bool)
   for cls in windows.classes(config, state.windows):
-    c, o = _window_contacts(config, grid, cls.slots, cls.origin, cls.size,
-                            p.alive[cls.slots])
+    c, o = _window_contacts(config, grid, cls.slots, cls.origin, cls.size, p.alive)
     contacts = contacts.at[cls.slots].set(c, unique_indices=True)
     overflow = overflow.at[cls.slots].set(o, unique_indices=True)
 
