@@ -20,6 +20,11 @@ depend only on the particle and the cell, so stamping a cell twice is exact: the
 spill costs time, not accuracy (``stats.window_overflow`` counts it). Merging reads
 the spilled particles' contacts in their big windows likewise.
 
+Each class lists its live particles first (``assign``), and a class of more than
+``LIVE_CHUNK`` windows is stamped, and read by merging, a chunk at a time in a
+while loop that stops at its last live particle (``for_each_live_chunk``): the
+cost follows the live particles, not the capacity a user reserves.
+
 Heights follow every particle's own window, so the cost of stamping goes with the
 sizes particles need, not with the largest size: at 500 drops on 500^2 (capacity
 575) the default layout (one big window in eight) evaluates 96k window cells where

@@ -25,8 +25,9 @@ ID (docs/paper.md).
 
 Speed: each particle stamps one fixed-size square window of the size it needs
 (``dropsim.windows``: classes of sides from ``SimConfig.window_layout``, and an
-exact spill pass for particles that find no window of their size left), and the
-height and ID maps come from a single scatter-max of packed keys: the top bits of
+exact spill pass for particles that find no window of their size left; a big
+class is stamped a chunk at a time up to its last live particle), and the
+height and ID maps come from a scatter-max of packed keys: the top bits of
 a key are the stamp height's float32 bits (positive floats order like their bit
 patterns), then ``config.id_bits`` bits of particle slot, and the lowest bit says
 whether the particle is a residual droplet (``key_low_bits``). Stamp heights are therefore

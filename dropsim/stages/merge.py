@@ -38,13 +38,14 @@ from dropsim.windows import gather_rows as _gather_rows, scratch_shape
 from dropsim.types import Params, SimConfig, State
 
 
-# Particles whose window holds another particle's cell, per pass of the contact
-# loop, as a fraction of the window class. In the rain benchmark at 500 drops on
-# 500^2 (one window in eight big) 61-67 % of the big windows (moving drops) were
-# busy and 14-19 % of the small ones, so one pass nearly always suffices; more
-# take more passes (each costs a fixed overhead).
-BUSY_FRACTION_SMALL = 4   # 1/4 of a small-window class per pass
-BUSY_FRACTION_BIG = 1     # the whole big-window class in one pass
+# Busy windows (holding another particle's cell) taken per pass of the contact
+# loop, at most. In the rain benchmark at 500 drops on 500^2, 14-19 % of the live
+# particles' small windows were busy (60-80) and most of the big windows' (the
+# drops that need one, 17-30), so one pass nearly always suffices; more take more
+# passes. Fixed numbers, not fractions of the class: the busy count follows the
+# drops on the pane, not the capacity.
+BUSY_CHUNK_SMALL = 128
+BUSY_CHUNK_BIG = 64
 
 
 def _contacts_of(config: SimConfig, owner: jax.Array, slots: jax.Array):
@@ -107,8 +108,7 @@ def _window_contacts(config: SimConfig, grid: jax.Array, slots: jax.Array,
   # follows the live count, not the capacity).
   busy = windows.for_each_live_chunk(windows.WindowClass(slots, origin, size), alive,
                                      is_busy, jnp.zeros((m,), bool))
-  part = BUSY_FRACTION_BIG if size == config.window else BUSY_FRACTION_SMALL
-  k = min(m, max(1, -(-m // part)))
+  k = min(m, BUSY_CHUNK_BIG if size == config.window else BUSY_CHUNK_SMALL)
   rank = _util.prefix_sum(busy) - 1
   num_busy = jnp.sum(busy, dtype=jnp.int32)
 
