@@ -1,9 +1,10 @@
 """XLA:CPU workarounds, in one place, each with the measurement behind it and a
 switch (issue 13).
 
-The step is written for XLA:CPU, where a kernel launch has a fixed cost and the
-fusion pass recomputes cheap producers per consumer element. Three rewrites help
-there and may not elsewhere; each is exact (a run is bit for bit the same with it
+The step is written for XLA:CPU, where every kernel costs compile time and memory
+maps (a launch itself is cheap: ~0.15 us measured) and the fusion pass recomputes
+cheap producers per consumer element. These rewrites help there and may not
+elsewhere; each is exact (a run is bit for bit the same with it
 on or off, a rendered frame the same to float32 rounding: ``tests/test_xla_cpu.py``),
 so a GPU run can measure without them:
 
@@ -36,11 +37,12 @@ so a GPU run can measure without them:
 ``blocked_prefix_sums``
   XLA:CPU lowers a cumulative sum over the particles (``jnp.cumsum``, and the one
   inside ``jnp.nonzero``) to a blocked reduce-window in about 6 kernels; the step
-  ranks particles with ~10 of them (window classes, busy windows, free slots, the
-  slots merging moved). :func:`dropsim._util.prefix_sum` writes the same sums as
-  two masked reductions (within blocks of 32, and over the block totals): 3
-  kernels, 3.3-3.8 against 7.0 us for 576 ints (``benchmarks/README.md``,
-  "Kernels"). Exact (integers). Off: ``jnp.cumsum`` and ``jnp.nonzero``.
+  ranks particles with ~15 of them (window classes, spill ranks, busy windows,
+  free slots, the slots merging moved). :func:`dropsim._util.prefix_sum` writes
+  the same sums as two masked reductions (within blocks of 32, and over the block
+  totals): 3 kernels, 3.3-3.8 against 7.0 us for 576 ints; 480 -> 457 kernels in
+  a step at 96^2, capacity 64 (``benchmarks/README.md``, "Third round"). Exact
+  (integers). Off: ``jnp.cumsum`` and ``jnp.nonzero``.
 
 Switches: the environment variable ``DROPSIM_XLA_CPU_WORKAROUNDS=0`` (read at
 import) turns them all off; :func:`configure` sets them one by one in a running
@@ -78,7 +80,8 @@ ACTIVE = _from_environment()
 
 def configure(**flags: bool) -> Workarounds:
   """Sets workarounds by name (``unrolled_threefry``, ``computed_once``,
-  ``one_trip_loops``, ``own_kernel``, ``blocked_prefix_sums``) and clears jax's caches so that the next calls retrace.
+  ``one_trip_loops``, ``own_kernel``, ``blocked_prefix_sums``) and clears jax's
+  caches so that the next calls retrace.
   Returns the settings before the change (pass them back to restore)."""
   names = {f.name for f in dataclasses.fields(Workarounds)}
   unknown = sorted(set(flags) - names)
