@@ -210,6 +210,9 @@ def for_each_live_chunk(cls: WindowClass, alive: jax.Array, body, carry):
   of at most ``LIVE_CHUNK`` rows is one static call of ``body`` on all of them,
   without a loop (fewer kernels; a small class costs little). Not
   reverse-differentiable: callers stop gradients."""
+  if cls.valid is not None:
+    raise ValueError("for_each_live_chunk: a class with a valid mask (a spill chunk) "
+                     "is not looped over live rows")
   m = cls.slots.shape[0]
   if m <= LIVE_CHUNK:
     return body(cls, jnp.int32(0), carry)
@@ -221,9 +224,7 @@ def for_each_live_chunk(cls: WindowClass, alive: jax.Array, body, carry):
     t, carry = c
     start = jnp.minimum(t * k, m - k)
     chunk = WindowClass(jax.lax.dynamic_slice(cls.slots, (start,), (k,)),
-                        jax.lax.dynamic_slice(cls.origin, (start, 0), (k, 2)),
-                        cls.size, None if cls.valid is None else
-                        jax.lax.dynamic_slice(cls.valid, (start,), (k,)))
+                        jax.lax.dynamic_slice(cls.origin, (start, 0), (k, 2)), cls.size)
     return t + 1, body(chunk, start, carry)
 
   return jax.lax.while_loop(lambda c: c[0] * k < extent, trip, (jnp.int32(0), carry))[1]

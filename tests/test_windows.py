@@ -19,17 +19,29 @@ def test_layout_is_big_windows_then_small_ones():
   assert dropsim.SimConfig(capacity=64, big_windows=64).window_layout == ((18, 64),)
 
 
+# Sixteen particles in a row: the room each needs (cells), and 13 and 14 dead.
+NEED = np.array([0.5, 3.5, 2.5, 4.0, 1.5, 2.8, 0.2, 5.0, 2.1, 3.1, 1.2, 2.2, 0.9,
+                 0.1, 0.3, 0.7], np.float32)
+CENTRE = np.stack([10.0 + np.arange(16) + 0.5, np.full(16, 20.25)], axis=1)
+
+
+def sixteen_alive():
+  alive = np.ones(16, bool)
+  alive[[13, 14]] = False
+  return alive
+
+
+def assign_sixteen(config, alive):
+  return windows.assign(config, jnp.asarray(alive), jnp.asarray(NEED),
+                        jnp.asarray(CENTRE, jnp.float32))
+
+
 def test_particles_are_ranked_biggest_need_first_and_the_rest_spill():
   config = dropsim.SimConfig(height=40, width=40, capacity=16, big_windows=3,
                              small_window=8)
   assert config.window_layout == ((18, 3), (8, 13))  # reach 8 and 3 cells
-  need = np.array([0.5, 3.5, 2.5, 4.0, 1.5, 2.8, 0.2, 5.0, 2.1, 3.1, 1.2, 2.2, 0.9,
-                   0.1, 0.3, 0.7], np.float32)
-  alive = np.ones(16, bool)
-  alive[[13, 14]] = False
-  centre = np.stack([10.0 + np.arange(16) + 0.5, np.full(16, 20.25)], axis=1)
-  w = windows.assign(config, jnp.asarray(alive), jnp.asarray(need),
-                     jnp.asarray(centre, jnp.float32))
+  alive = sixteen_alive()
+  w = assign_sixteen(config, alive)
   # Needing more than 3 cells: 1, 3, 7, 9, in slot order; then the other live
   # ones in slot order, then the dead 13 and 14.
   order = [1, 3, 7, 9, 0, 2, 4, 5, 6, 8, 10, 11, 12, 15, 13, 14]
@@ -44,8 +56,7 @@ def test_particles_are_ranked_biggest_need_first_and_the_rest_spill():
   # With room for all of them, nobody spills and the order is the same.
   roomy = dropsim.SimConfig(height=40, width=40, capacity=16, big_windows=4,
                             small_window=8)
-  w = windows.assign(roomy, jnp.asarray(alive), jnp.asarray(need),
-                     jnp.asarray(centre, jnp.float32))
+  w = assign_sixteen(roomy, alive)
   assert int(w.num_spill) == 0
   np.testing.assert_array_equal(np.asarray(w.slots), order)
 
@@ -79,21 +90,15 @@ def test_dead_slots_fill_the_big_class_before_drops_that_fit_small_windows():
   # window and the big class lists only the four that need it before its dead.
   config = dropsim.SimConfig(height=40, width=40, capacity=16, big_windows=6,
                              small_window=8)
-  need = np.array([0.5, 3.5, 2.5, 4.0, 1.5, 2.8, 0.2, 5.0, 2.1, 3.1, 1.2, 2.2, 0.9,
-                   0.1, 0.3, 0.7], np.float32)
-  alive = np.ones(16, bool)
-  alive[[13, 14]] = False
-  centre = np.stack([10.0 + np.arange(16) + 0.5, np.full(16, 20.25)], axis=1)
-  w = windows.assign(config, jnp.asarray(alive), jnp.asarray(need),
-                     jnp.asarray(centre, jnp.float32))
+  alive = sixteen_alive()
+  w = assign_sixteen(config, alive)
   np.testing.assert_array_equal(np.asarray(w.slots),
                                 [1, 3, 7, 9, 13, 14, 0, 2, 4, 5, 6, 8, 10, 11, 12, 15])
   assert int(w.num_spill) == 0
   # Only one dead slot for two free big windows: a particle that fits a small
   # window takes the last one (the first in slot order).
   alive[13] = True
-  w = windows.assign(config, jnp.asarray(alive), jnp.asarray(need),
-                     jnp.asarray(centre, jnp.float32))
+  w = assign_sixteen(config, alive)
   np.testing.assert_array_equal(np.asarray(w.slots),
                                 [1, 3, 7, 9, 14, 0, 2, 4, 5, 6, 8, 10, 11, 12, 13, 15])
 
