@@ -56,6 +56,9 @@ def _contacts_of(config: SimConfig, owner: jax.Array, slots: jax.Array):
   rows = own[:-2] | own[1:-1] | own[2:]
   near = rows[:, :-2] | rows[:, 1:-1] | rows[:, 2:]  # 3x3 dilation
   cand = jnp.where(near & (owner >= 0) & (owner != slots), owner, n).reshape(-1, k)
+  # Written once (``xla_cpu``: ``computed_once``): fused, each of the reductions
+  # below recomputed the transposed windows and their dilation per element.
+  cand = _util.computed_once(cand)
   # The smallest and the largest contact, then the next smallest ones; what is
   # left over is counted as overflow.
   lo = jnp.min(cand, axis=0)
