@@ -331,39 +331,52 @@ def gather_rows(grid, row_start, width):
 REMAP_UNROLL = 8  # absorbed slots relabelled by compares, above it by a table look-up
 
 
-def relabel(ids: jax.Array, moved: jax.Array, new_slot: jax.Array) -> jax.Array:
+def relabel(ids: jax.Array, moved: jax.Array, new_slot: jax.Array, *,
+            map_still_read: bool = False) -> jax.Array:
   """The ID map after the slots ``moved`` became ``new_slot[moved]``.
 
   Args:
     ids: (H, W) int32 slots, -1 where empty. moved: (n,) bool.
     new_slot: (n,) int32, the slot each moved slot's cells now belong to (-1: none).
+    map_still_read: whether the caller reads ``ids`` again after this (merging
+      does: its contacts). Only the speed depends on it, never the result.
 
   Up to ``REMAP_UNROLL`` moved slots (nearly every step) are relabelled by that
   many compare-and-selects in one fused pass; a table look-up per cell (a gather,
-  2-3x slower on XLA:CPU) replaces it in the steps where more moved. Under vmap
-  the look-up runs while any member needs it (the others keep the compares').
+  2-3x slower on XLA:CPU) is used beyond. The passes run in while loops of zero or
+  one trip (``dropsim.xla_cpu``: ``one_trip_loops``), so the grid is skipped in
+  steps where nothing moved and updated in place. Where the old map is still
+  read, an update in place costs XLA a copy of it (0.05-0.07 ms at 500^2), more
+  than the compares: with ``map_still_read`` they run every step into a new map
+  (a slot that did not move matches no cell), and only the look-up is looped.
+  Under vmap a loop runs while any member needs it (the others keep their map).
   """
   n = moved.shape[0]
   k = min(REMAP_UNROLL, n)
-  which = _util.first_true(moved, k, n)
+  which = _util.first_true(moved, k, n)  # n: unused, matches no cell
   target = new_slot.at[which].get(mode="fill", fill_value=-1)
   count = jnp.sum(moved, dtype=jnp.int32)
-  # The compares run every step, as one fused pass into a new map (which[j] == n,
-  # unused, matches no cell, so nothing changes where nothing moved): cheaper than
-  # the copy of the map XLA made to update it in place in a loop while the old map
-  # is still read (0.03-0.04 against 0.05-0.07 ms at 500^2).
-  few = ids
-  for j in range(k):
-    few = jnp.where(ids == which[j], target[j], few)
 
-  def many(_):
+  def few(ids):
+    out = ids
+    for j in range(k):
+      out = jnp.where(ids == which[j], target[j], out)
+    return out
+
+  def many(ids):
     return jnp.where(ids >= 0, new_slot[jnp.maximum(ids, 0)], -1)
 
-  # More than k moved: a table look-up, in a while loop of zero or one trip, not a
-  # cond (``dropsim.xla_cpu``: ``one_trip_loops``): XLA copies the grid out of a
-  # cond (0.07 ms at 500^2), while a loop body that is one fused pass updates its
-  # carry in place.
-  if not xla_cpu.ACTIVE.one_trip_loops:
-    return jax.lax.cond(count > k, many, lambda x: x, few)
-  return jax.lax.while_loop(lambda c: c[0], lambda c: (False, many(c[1])),
-                            (count > k, few))[1]
+  # While loops of zero or one trip, not conds (``dropsim.xla_cpu``:
+  # ``one_trip_loops``): XLA copies the grid out of a cond (0.07 ms at 500^2) and
+  # out of a loop body that holds one, while a loop body that is one fused pass
+  # updates its carry in place.
+  def once(todo, fn, ids):
+    if not xla_cpu.ACTIVE.one_trip_loops:
+      return jax.lax.cond(todo, fn, lambda x: x, ids)
+    return jax.lax.while_loop(lambda c: c[0], lambda c: (False, fn(c[1])), (todo, ids))[1]
+
+  if map_still_read:
+    # The look-up reads the old map, so the loop carries the compares' new one.
+    return once(count > k, lambda _: many(ids), few(ids))
+  ids = once((count > 0) & (count <= k), few, ids)
+  return once(count > k, many, ids)

@@ -20,10 +20,10 @@ so a GPU run can measure without them:
   its consumers, so ``_util.computed_once`` (a max over (x, 0)) forces one buffer.
   Off: the identity.
 ``one_trip_loops``
-  ``windows.relabel`` runs its table look-up over the grid only in steps where
-  more slots moved than it relabels by compares. As a ``cond``, XLA copied the ID
-  map out of the conditional (0.07 ms at 500^2); a while loop of zero or one trip
-  whose body is one fused pass updates the map in place. Off: ``lax.cond``.
+  ``windows.relabel`` skips the grid in steps where nothing moved. As a ``cond``,
+  XLA copied the ID map out of the conditional (0.07 ms at 500^2); a while loop of
+  zero or one trip whose body is one fused pass updates the map in place. Off:
+  ``lax.cond``.
 ``own_kernel``
   XLA:CPU fuses a per-pixel producer into each consumer element: under a
   (rows, cols, 3) frame every pixel's normal, refraction and table coordinates were

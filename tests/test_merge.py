@@ -1,5 +1,7 @@
 """§6: merging through the ID map."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -235,10 +237,12 @@ def test_components_match_union_find_reference(seed, lo, hi):
   assert any(len(g) > 2 for g in groups)  # the scene has real clusters
 
 
+@pytest.mark.parametrize("map_still_read", [False, True])
 @pytest.mark.parametrize("count", [0, 1, 8, 9, 40])
-def test_relabel_matches_a_table_look_up(count):
+def test_relabel_matches_a_table_look_up(count, map_still_read):
   # windows.relabel takes three paths: nothing moved, up to REMAP_UNROLL moved slots
-  # (compares), more (a table look-up). All must equal new_slot[ids].
+  # (compares), more (a table look-up), each in two arrangements (map_still_read:
+  # the compares every step). All must equal new_slot[ids].
   from dropsim.windows import REMAP_UNROLL, relabel
   assert REMAP_UNROLL == 8  # the counts above straddle it
   rng = np.random.default_rng(count)
@@ -247,7 +251,8 @@ def test_relabel_matches_a_table_look_up(count):
   moved = np.zeros(n, bool)
   moved[rng.choice(n, count, replace=False)] = True
   new_slot = np.where(moved, rng.integers(-1, n, n), np.arange(n)).astype(np.int32)
-  got = jax.jit(relabel)(jnp.asarray(ids), jnp.asarray(moved), jnp.asarray(new_slot))
+  got = jax.jit(functools.partial(relabel, map_still_read=map_still_read))(
+      jnp.asarray(ids), jnp.asarray(moved), jnp.asarray(new_slot))
   want = np.where(ids >= 0, new_slot[np.maximum(ids, 0)], -1)
   np.testing.assert_array_equal(np.asarray(got), want)
 

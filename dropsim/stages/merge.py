@@ -271,7 +271,7 @@ def merge_drops(config: SimConfig, params: Params, state: State) -> State:
       alive=p.alive & ~absorbed)
 
   new_slot = jnp.where(grouped, lowest[root], slots)
-  ids = relabel(state.ids, absorbed, new_slot)
+  ids = relabel(state.ids, absorbed, new_slot, map_still_read=True)
   stats = state.stats.replace(
       merges=state.stats.merges + jnp.sum(absorbed, dtype=jnp.int32),
       contact_overflow=state.stats.contact_overflow + jnp.any(overflow).astype(jnp.int32))
