@@ -44,6 +44,16 @@ so a GPU run can measure without them:
   a step at 96^2, capacity 64 (``benchmarks/README.md``, "Third round"). Exact
   (integers). Off: ``jnp.cumsum`` and ``jnp.nonzero``.
 
+``unpadded_stencils``
+  The 3x3 sums of smoothing (§5.2) and the boundary test of erosion were slices
+  of padded grids. XLA:CPU emits a ``pad`` fused into its consumer cell by cell,
+  with a branch per cell; the interior sums and the two edge rows (columns) put
+  together with a ``concatenate`` are vector code
+  (``dropsim.stages.smoothing.sum3``). Height map, smoothing and erosion on the
+  500^2 benchmark scene: 0.53-0.56 -> 0.31-0.33 ms (``benchmarks/README.md``,
+  "Fourth round"). Exact: the same sums in the same order. Off: slices of
+  ``jnp.pad``.
+
 Switches: the environment variable ``DROPSIM_XLA_CPU_WORKAROUNDS=0`` (read at
 import) turns them all off; :func:`configure` sets them one by one in a running
 process. They are read when a function is traced, so :func:`configure` clears
@@ -65,6 +75,7 @@ class Workarounds:
   one_trip_loops: bool = True
   own_kernel: bool = True
   blocked_prefix_sums: bool = True
+  unpadded_stencils: bool = True
 
 
 def _from_environment() -> Workarounds:
@@ -72,7 +83,7 @@ def _from_environment() -> Workarounds:
   if value not in ("0", "1", "false", "true", "off", "on"):
     raise ValueError(f"DROPSIM_XLA_CPU_WORKAROUNDS={value!r}: use 1 (on) or 0 (off)")
   on = value in ("1", "true", "on")
-  return Workarounds(on, on, on, on, on)
+  return Workarounds(on, on, on, on, on, on)
 
 
 ACTIVE = _from_environment()
@@ -80,7 +91,8 @@ ACTIVE = _from_environment()
 
 def configure(**flags: bool) -> Workarounds:
   """Sets workarounds by name (``unrolled_threefry``, ``computed_once``,
-  ``one_trip_loops``, ``own_kernel``, ``blocked_prefix_sums``) and clears jax's
+  ``one_trip_loops``, ``own_kernel``, ``blocked_prefix_sums``,
+  ``unpadded_stencils``) and clears jax's
   caches so that the next calls retrace.
   Returns the settings before the change (pass them back to restore)."""
   names = {f.name for f in dataclasses.fields(Workarounds)}

@@ -31,8 +31,8 @@ Drainage (an addition, docs/paper.md, "Film drainage"): before smoothing, the fi
 (Jeffreys 1930), exactly in time: ``drain``.
 
 Periodic boundaries (``SimConfig.wrap_x``, ``wrap_y``): the 3x3 neighbourhoods and
-the boundary test read the cells across a wrapped seam (``dropsim.periodic.pad1``),
-so a trail that crosses the seam is smoothed and eroded as one.
+the boundary test read the cells across a wrapped seam (``sum3``), so a trail that
+crosses the seam is smoothed and eroded as one.
 
 Volume is not conserved by these operators (§7.1); mass lives in the particles.
 """
@@ -42,16 +42,49 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from dropsim import periodic
+from dropsim import periodic, xla_cpu
 from dropsim.types import Params, SimConfig, State
+
+
+def sum3(x: jax.Array, axis: int, wrap: bool = False, outside: float = 0.0) -> jax.Array:
+  """Sums of three neighbouring cells along ``axis`` (0: rows, 1: columns), same
+  shape as ``x``: (x[i - 1] + x[i]) + x[i + 1], where the cell beyond an edge is
+  ``outside``, or the one across the seam if ``wrap`` (``dropsim.periodic``).
+
+  Written as the interior sums and the two edge rows (or columns) put together,
+  not as slices of a padded grid: XLA:CPU emits a ``pad`` fused into a stencil
+  cell by cell, a branch per cell (``dropsim.xla_cpu``: ``unpadded_stencils``;
+  the same sums, in the same order, with it off).
+  """
+  n = x.shape[axis]
+  take = lambda a, b: jax.lax.slice_in_dim(x, a, b, axis=axis)
+  if not xla_cpu.ACTIVE.unpadded_stencils:
+    if wrap:
+      p = jnp.concatenate([take(n - 1, n), x, take(0, 1)], axis=axis)
+    else:
+      p = jnp.pad(x, [(1, 1) if a == axis else (0, 0) for a in range(x.ndim)],
+                  constant_values=outside)
+    part = lambda a: jax.lax.slice_in_dim(p, a, a + n, axis=axis)
+    return part(0) + part(1) + part(2)
+  before = take(n - 1, n) if wrap else jnp.full_like(take(0, 1), outside)
+  after = take(0, 1) if wrap else jnp.full_like(take(0, 1), outside)
+  first = before + take(0, 1) + take(1, 2)
+  middle = take(0, n - 2) + take(1, n - 1) + take(2, n)
+  last = take(n - 2, n - 1) + take(n - 1, n) + after
+  return jnp.concatenate([first, middle, last], axis=axis)
+
+
+def _box_sum(x: jax.Array, config: SimConfig | None) -> jax.Array:
+  """3x3 sums of ``x`` (H, W), rows first; zero beyond the pane, periodic along
+  the axes that ``config`` wraps."""
+  wrap_x, wrap_y = periodic.wraps(config) if config is not None else (False, False)
+  return sum3(sum3(x, 0, wrap_y), 1, wrap_x)
 
 
 def box_average(height: jax.Array, config: SimConfig | None = None) -> jax.Array:
   """3x3 mean with zero padding, (H, W) -> (H, W); periodic along the axes that
   ``config`` wraps (``dropsim.periodic``)."""
-  p = jnp.pad(height, 1) if config is None else periodic.pad1(config, height, 0)
-  rows = p[:-2] + p[1:-1] + p[2:]
-  return (rows[:, :-2] + rows[:, 1:-1] + rows[:, 2:]) / 9.0
+  return _box_sum(height, config) / 9.0
 
 
 def smoothing_weight(config: SimConfig, params: Params) -> jax.Array:
@@ -84,19 +117,13 @@ def smooth(config: SimConfig, params: Params, height: jax.Array,
 def boundary_cells(height: jax.Array, config: SimConfig | None = None) -> jax.Array:
   """(H, W) bool: wet cells with at least one dry 4-neighbour (outside is dry; along
   an axis that ``config`` wraps, the neighbour across the seam)."""
-  if config is None or not periodic.any_wrap(config):
-    dry = jnp.pad(height <= 0, 1, constant_values=True)
-  else:
-    dry = periodic.pad1(config, height <= 0, True)
-  # Left and right neighbours through a 1x3 max ``reduce_window`` (it also sees the
-  # cell itself, which is wet wherever the result counts). It is a kernel of its own
-  # that XLA:CPU does not fuse, so ``height`` (the smoothed map, in a step) is
-  # materialised once; with four shifted slices XLA recomputed the 3x3 average inside
-  # every neighbour test: 1.15 -> 0.52 ms at 500^2, 4.0 -> 1.5 ms at 1000^2.
-  side = jax.lax.reduce_window(dry[1:-1].astype(jnp.int8), jnp.int8(0), jax.lax.max,
-                               (1, 3), (1, 1), "VALID") > 0
-  any_dry = side | dry[:-2, 1:-1] | dry[2:, 1:-1]
-  return (height > 0) & any_dry
+  wrap_x, wrap_y = periodic.wraps(config) if config is not None else (False, False)
+  # Dry neighbours counted as float32 ones (the cell itself is 0 wherever the
+  # result counts): XLA:CPU emits these sums as vector code, where shifted bool
+  # masks, a max reduce-window or a padded map cost 1.5-3x more at 500^2.
+  dry = jnp.where(height <= 0, 1.0, 0.0)
+  count = sum3(dry, 0, wrap_y, outside=1.0) + sum3(dry, 1, wrap_x, outside=1.0)
+  return (height > 0) & (count > 0)
 
 
 def erode(config: SimConfig, params: Params, height: jax.Array,
@@ -128,28 +155,22 @@ def drain_and_smooth_pinned(config: SimConfig, params: Params, height: jax.Array
                             ids: jax.Array) -> jax.Array:
   """``smooth(drain(height, ids < 0), ids)`` with pinning, bit for bit, in fewer passes.
 
-  The drained map is written once, padded, with the sign bit saying which side of
-  the contact line a cell is on (+: under a drop, -: film; heights are >= 0, and a
-  dry film cell is -0.0). One 3x3 pass then reads both averages from it, where the
-  composition writes the drained map, pads it twice (all cells and drop cells) and
-  reads 18 taps: 0.71 -> 0.48 ms for the stage at 500^2 (best of interleaved runs,
-  /tmp/probe/cmp_smooth.py in the issue-9 note). The sums are taken in the same
-  order as ``box_average``, so the result is identical.
+  The drained map carries the sign bit to say which side of the contact line a
+  cell is on (+: under a drop, -: film; heights are >= 0, and a dry film cell is
+  -0.0), so both averages are read from it, where the composition writes the
+  drained map and pads it twice (all cells and drop cells): 0.71 -> 0.48 ms for
+  the stage at 500^2 (best of interleaved runs, the issue-9 note). The sums are
+  taken in the same order as ``box_average`` (``sum3``), so the result is
+  identical.
   """
   under = ids >= 0
   drained = drain(config, params, height, ~under)
-  signed = periodic.pad1(config, jnp.where(under, drained, -drained), 0)
+  signed = jnp.where(under, drained, -drained)
   drop_side = lambda t: ~jnp.signbit(t)
-
-  def box(tap):
-    rows = tap(signed[:-2]) + tap(signed[1:-1]) + tap(signed[2:])
-    return (rows[:, :-2] + rows[:, 1:-1] + rows[:, 2:]) / 9.0
-
-  box_all = box(lambda t: jnp.where(drop_side(t), t, -t))
-  box_drop = box(lambda t: jnp.where(drop_side(t), t, 0.0))
-  centre = signed[1:-1, 1:-1]
-  under = drop_side(centre)
-  drained = jnp.where(under, centre, -centre)  # read back: no second grid written
+  box_all = _box_sum(jnp.where(drop_side(signed), signed, -signed), config) / 9.0
+  box_drop = _box_sum(jnp.where(drop_side(signed), signed, 0.0), config) / 9.0
+  under = drop_side(signed)
+  drained = jnp.where(under, signed, -signed)  # read back: no second grid written
   w = smoothing_weight(config, params)
   same = jnp.where(under, box_drop, box_all - box_drop)
   blended = jnp.where(drained > 0, drained + w * (same - drained), 0.0)
