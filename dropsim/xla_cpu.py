@@ -45,14 +45,13 @@ so a GPU run can measure without them:
   (integers). Off: ``jnp.cumsum`` and ``jnp.nonzero``.
 
 ``unpadded_stencils``
-  The 3x3 sums of smoothing (§5.2) and the boundary test of erosion were slices
-  of padded grids. XLA:CPU emits a ``pad`` fused into its consumer cell by cell,
-  with a branch per cell; the interior sums and the two edge rows (columns) put
-  together with a ``concatenate`` are vector code
-  (``dropsim.stages.smoothing.sum3``). Height map, smoothing and erosion on the
-  500^2 benchmark scene: 0.53-0.56 -> 0.31-0.33 ms (``benchmarks/README.md``,
-  "Fourth round"). Exact: the same sums in the same order. Off: slices of
-  ``jnp.pad``.
+  Erosion's boundary test (§5.2) read shifted bool masks of a padded map and a
+  1x3 max reduce-window. XLA:CPU emits a ``pad`` fused into its consumer cell by
+  cell, with a branch per cell; ``dropsim.stages.smoothing.sum3`` counts the dry
+  neighbours in float32 as the interior sums and the two edge rows (columns) put
+  together with a ``concatenate``: the 500^2 step 1.31 -> 1.24 ms (in-process
+  interleaved A/B, ``benchmarks/README.md``, "Fourth round"). Exact. Off: the
+  same sums as slices of ``jnp.pad``.
 
 Switches: the environment variable ``DROPSIM_XLA_CPU_WORKAROUNDS=0`` (read at
 import) turns them all off; :func:`configure` sets them one by one in a running

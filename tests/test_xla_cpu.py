@@ -76,8 +76,8 @@ def test_each_switch_changes_the_program():
   assert primitives({**on, "computed_once": False})["reduce_max"] < base["reduce_max"]
   # the particle rankings' cumsums (the float one over a drop's hemispheres stays)
   assert primitives({**on, "blocked_prefix_sums": False})["cumsum"] >= base["cumsum"] + 5
-  # smoothing's two boxes and erosion's boundary test: pads instead of edge rows
-  assert primitives({**on, "unpadded_stencils": False})["pad"] >= base["pad"] + 6
+  # erosion's boundary test: a pad per axis instead of edge rows
+  assert primitives({**on, "unpadded_stencils": False})["pad"] == base["pad"] + 2
 
 
 @pytest.mark.parametrize("shape", [(1,), (5,), (32,), (33,), (576,), (1025,), (70, 3)])

@@ -31,8 +31,8 @@ Drainage (an addition, docs/paper.md, "Film drainage"): before smoothing, the fi
 (Jeffreys 1930), exactly in time: ``drain``.
 
 Periodic boundaries (``SimConfig.wrap_x``, ``wrap_y``): the 3x3 neighbourhoods and
-the boundary test read the cells across a wrapped seam (``sum3``), so a trail that
-crosses the seam is smoothed and eroded as one.
+the boundary test read the cells across a wrapped seam (``dropsim.periodic.pad1``,
+``sum3``), so a trail that crosses the seam is smoothed and eroded as one.
 
 Volume is not conserved by these operators (§7.1); mass lives in the particles.
 """
@@ -54,7 +54,8 @@ def sum3(x: jax.Array, axis: int, wrap: bool = False, outside: float = 0.0) -> j
   Written as the interior sums and the two edge rows (or columns) put together,
   not as slices of a padded grid: XLA:CPU emits a ``pad`` fused into a stencil
   cell by cell, a branch per cell (``dropsim.xla_cpu``: ``unpadded_stencils``;
-  the same sums, in the same order, with it off).
+  the same sums, in the same order, with it off). Used by erosion's boundary
+  test.
   """
   n = x.shape[axis]
   take = lambda a, b: jax.lax.slice_in_dim(x, a, b, axis=axis)
@@ -74,17 +75,12 @@ def sum3(x: jax.Array, axis: int, wrap: bool = False, outside: float = 0.0) -> j
   return jnp.concatenate([first, middle, last], axis=axis)
 
 
-def _box_sum(x: jax.Array, config: SimConfig | None) -> jax.Array:
-  """3x3 sums of ``x`` (H, W), rows first; zero beyond the pane, periodic along
-  the axes that ``config`` wraps."""
-  wrap_x, wrap_y = periodic.wraps(config) if config is not None else (False, False)
-  return sum3(sum3(x, 0, wrap_y), 1, wrap_x)
-
-
 def box_average(height: jax.Array, config: SimConfig | None = None) -> jax.Array:
   """3x3 mean with zero padding, (H, W) -> (H, W); periodic along the axes that
   ``config`` wraps (``dropsim.periodic``)."""
-  return _box_sum(height, config) / 9.0
+  p = jnp.pad(height, 1) if config is None else periodic.pad1(config, height, 0)
+  rows = p[:-2] + p[1:-1] + p[2:]
+  return (rows[:, :-2] + rows[:, 1:-1] + rows[:, 2:]) / 9.0
 
 
 def smoothing_weight(config: SimConfig, params: Params) -> jax.Array:
@@ -119,8 +115,10 @@ def boundary_cells(height: jax.Array, config: SimConfig | None = None) -> jax.Ar
   an axis that ``config`` wraps, the neighbour across the seam)."""
   wrap_x, wrap_y = periodic.wraps(config) if config is not None else (False, False)
   # Dry neighbours counted as float32 ones (the cell itself is 0 wherever the
-  # result counts): XLA:CPU emits these sums as vector code, where shifted bool
-  # masks, a max reduce-window or a padded map cost 1.5-3x more at 500^2.
+  # result counts) by ``sum3``: the 500^2 step 1.31 -> 1.24 ms against shifted bool
+  # masks of a padded map and a 1x3 max reduce-window (in-process interleaved A/B).
+  # (The 3x3 averages above stay slices of a padded map: written with ``sum3``,
+  # XLA:CPU split them into more passes, and the step was no faster.)
   dry = jnp.where(height <= 0, 1.0, 0.0)
   count = sum3(dry, 0, wrap_y, outside=1.0) + sum3(dry, 1, wrap_x, outside=1.0)
   return (height > 0) & (count > 0)
@@ -155,22 +153,28 @@ def drain_and_smooth_pinned(config: SimConfig, params: Params, height: jax.Array
                             ids: jax.Array) -> jax.Array:
   """``smooth(drain(height, ids < 0), ids)`` with pinning, bit for bit, in fewer passes.
 
-  The drained map carries the sign bit to say which side of the contact line a
-  cell is on (+: under a drop, -: film; heights are >= 0, and a dry film cell is
-  -0.0), so both averages are read from it, where the composition writes the
-  drained map and pads it twice (all cells and drop cells): 0.71 -> 0.48 ms for
-  the stage at 500^2 (best of interleaved runs, the issue-9 note). The sums are
-  taken in the same order as ``box_average`` (``sum3``), so the result is
-  identical.
+  The drained map is written once, padded, with the sign bit saying which side of
+  the contact line a cell is on (+: under a drop, -: film; heights are >= 0, and a
+  dry film cell is -0.0). One 3x3 pass then reads both averages from it, where the
+  composition writes the drained map, pads it twice (all cells and drop cells) and
+  reads 18 taps: 0.71 -> 0.48 ms for the stage at 500^2 (best of interleaved runs,
+  /tmp/probe/cmp_smooth.py in the issue-9 note). The sums are taken in the same
+  order as ``box_average``, so the result is identical.
   """
   under = ids >= 0
   drained = drain(config, params, height, ~under)
-  signed = jnp.where(under, drained, -drained)
+  signed = periodic.pad1(config, jnp.where(under, drained, -drained), 0)
   drop_side = lambda t: ~jnp.signbit(t)
-  box_all = _box_sum(jnp.where(drop_side(signed), signed, -signed), config) / 9.0
-  box_drop = _box_sum(jnp.where(drop_side(signed), signed, 0.0), config) / 9.0
-  under = drop_side(signed)
-  drained = jnp.where(under, signed, -signed)  # read back: no second grid written
+
+  def box(tap):
+    rows = tap(signed[:-2]) + tap(signed[1:-1]) + tap(signed[2:])
+    return (rows[:, :-2] + rows[:, 1:-1] + rows[:, 2:]) / 9.0
+
+  box_all = box(lambda t: jnp.where(drop_side(t), t, -t))
+  box_drop = box(lambda t: jnp.where(drop_side(t), t, 0.0))
+  centre = signed[1:-1, 1:-1]
+  under = drop_side(centre)
+  drained = jnp.where(under, centre, -centre)  # read back: no second grid written
   w = smoothing_weight(config, params)
   same = jnp.where(under, box_drop, box_all - box_drop)
   blended = jnp.where(drained > 0, drained + w * (same - drained), 0.0)
