@@ -53,6 +53,18 @@ so a GPU run can measure without them:
   interleaved A/B, ``benchmarks/README.md``, "Fourth round"). Exact. Off: the
   same sums as slices of ``jnp.pad``.
 
+``dynamic_pad``
+  Smoothing's drained, signed map (§5.2) was padded with ``jnp.pad``. XLA fused
+  the map's computation (the height decode, the drain's rsqrt) into the pad,
+  wrote the rsqrt factor apart for its second reader, and the 3x3 pass read the
+  centre cell again from the height, the key grid and that factor (XLA folds a
+  slice of a pad back to the operand). :func:`zero_pad1` writes the map into a
+  zero grid with a ``dynamic_update_slice`` at an offset XLA cannot fold: one
+  pass less, and the 3x3 pass reads only the padded map. The 500^2 step 2.04 ->
+  1.85 ms in-process in a slow phase of the machine (``benchmarks/README.md``,
+  "Fourth round"); with a constant offset XLA rewrites the update to the same
+  pad. Exact. Off: ``jnp.pad``.
+
 Switches: the environment variable ``DROPSIM_XLA_CPU_WORKAROUNDS=0`` (read at
 import) turns them all off; :func:`configure` sets them one by one in a running
 process. They are read when a function is traced, so :func:`configure` clears
@@ -65,6 +77,7 @@ import dataclasses
 import os
 
 import jax
+import jax.numpy as jnp
 
 
 @dataclasses.dataclass
@@ -75,6 +88,7 @@ class Workarounds:
   own_kernel: bool = True
   blocked_prefix_sums: bool = True
   unpadded_stencils: bool = True
+  dynamic_pad: bool = True
 
 
 def _from_environment() -> Workarounds:
@@ -82,7 +96,7 @@ def _from_environment() -> Workarounds:
   if value not in ("0", "1", "false", "true", "off", "on"):
     raise ValueError(f"DROPSIM_XLA_CPU_WORKAROUNDS={value!r}: use 1 (on) or 0 (off)")
   on = value in ("1", "true", "on")
-  return Workarounds(on, on, on, on, on, on)
+  return Workarounds(on, on, on, on, on, on, on)
 
 
 ACTIVE = _from_environment()
@@ -91,7 +105,7 @@ ACTIVE = _from_environment()
 def configure(**flags: bool) -> Workarounds:
   """Sets workarounds by name (``unrolled_threefry``, ``computed_once``,
   ``one_trip_loops``, ``own_kernel``, ``blocked_prefix_sums``,
-  ``unpadded_stencils``) and clears jax's
+  ``unpadded_stencils``, ``dynamic_pad``) and clears jax's
   caches so that the next calls retrace.
   Returns the settings before the change (pass them back to restore)."""
   names = {f.name for f in dataclasses.fields(Workarounds)}
@@ -122,3 +136,16 @@ def own_kernel(fn, pred_source: jax.Array, *args):
   first = pred_source.reshape(-1)[0]
   return jax.lax.cond(first == first, fn, fn, *args)
 
+
+def zero_pad1(x: jax.Array, source: jax.Array) -> jax.Array:
+  """``jnp.pad(x, 1)`` (zeros beyond every edge), written as an update of a zero
+  grid at an offset of 1 that XLA cannot fold (the ``dynamic_pad`` workaround
+  above; with it off, ``jnp.pad``). ``source``: any integer array of the
+  computation, read only to make the offset opaque: the offset is
+  ``(s | 1) & 1`` = 1 for every value s of its first element."""
+  if not ACTIVE.dynamic_pad:
+    return jnp.pad(x, 1)
+  first = source.reshape(-1)[0]
+  one = (first | 1) & 1
+  zeros = jnp.zeros(tuple(d + 2 for d in x.shape), x.dtype)
+  return jax.lax.dynamic_update_slice(zeros, x, (one,) * x.ndim)

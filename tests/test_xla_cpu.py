@@ -54,7 +54,8 @@ def test_a_run_is_bit_identical_without_the_workarounds():
   assert int(state.stats.merges) > 0 and int(dropsim.live_count(state)) > 5
   before = xla_cpu.configure(unrolled_threefry=False, computed_once=False,
                              one_trip_loops=False, own_kernel=False,
-                             blocked_prefix_sums=False, unpadded_stencils=False)
+                             blocked_prefix_sums=False, unpadded_stencils=False,
+                             dynamic_pad=False)
   try:
     assert not any(xla_cpu.settings().values())
     digest, _ = run_digest()
@@ -78,6 +79,10 @@ def test_each_switch_changes_the_program():
   assert primitives({**on, "blocked_prefix_sums": False})["cumsum"] >= base["cumsum"] + 5
   # erosion's boundary test: a pad per axis instead of edge rows
   assert primitives({**on, "unpadded_stencils": False})["pad"] == base["pad"] + 2
+  # smoothing's padded map: a pad instead of an update of a zero grid
+  off = primitives({**on, "dynamic_pad": False})
+  assert (off["pad"], off["dynamic_update_slice"]) == (base["pad"] + 1,
+                                                       base["dynamic_update_slice"] - 1)
 
 
 @pytest.mark.parametrize("shape", [(1,), (5,), (32,), (33,), (576,), (1025,), (70, 3)])
@@ -116,6 +121,14 @@ def test_sum3_is_the_three_cell_sum_with_either_edge(shape, unpadded):
         np.testing.assert_allclose(np.asarray(got), want, rtol=1e-6)
   finally:
     xla_cpu.configure(**dataclasses.asdict(before))
+
+
+@pytest.mark.parametrize("first", [-1, 0, 7, -2**31, 2**31 - 1])
+def test_zero_pad1_is_a_zero_pad_whatever_its_source(first):
+  x = np.random.default_rng(1).random((4, 6)).astype(np.float32)
+  source = jax.numpy.full((3,), first, jax.numpy.int32)
+  got = jax.jit(xla_cpu.zero_pad1)(jax.numpy.asarray(x), source)
+  np.testing.assert_array_equal(np.asarray(got), np.pad(x, 1))
 
 
 def test_unknown_or_non_bool_switches_are_refused():
