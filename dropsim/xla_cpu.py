@@ -60,7 +60,8 @@ so a GPU run can measure without them:
   centre cell again from the height, the key grid and that factor (XLA folds a
   slice of a pad back to the operand). :func:`zero_pad1` writes the map into a
   zero grid with a ``dynamic_update_slice`` at an offset XLA cannot fold: one
-  pass less, and the 3x3 pass reads only the padded map. The 500^2 step 2.04 ->
+  pass less, and the 3x3 pass reads only the padded map (the offset, 1, passes
+  through an ``optimization_barrier``). The 500^2 step 2.04 ->
   1.85 ms in-process in a slow phase of the machine (``benchmarks/README.md``,
   "Fourth round"); with a constant offset XLA rewrites the update to the same
   pad. Exact. Off: ``jnp.pad``.
@@ -78,6 +79,7 @@ import os
 
 import jax
 import jax.numpy as jnp
+from jax import custom_batching
 
 
 @dataclasses.dataclass
@@ -137,15 +139,46 @@ def own_kernel(fn, pred_source: jax.Array, *args):
   return jax.lax.cond(first == first, fn, fn, *args)
 
 
-def zero_pad1(x: jax.Array, source: jax.Array) -> jax.Array:
-  """``jnp.pad(x, 1)`` (zeros beyond every edge), written as an update of a zero
-  grid at an offset of 1 that XLA cannot fold (the ``dynamic_pad`` workaround
-  above; with it off, ``jnp.pad``). ``source``: any integer array of the
-  computation, read only to make the offset opaque: the offset is
-  ``(s | 1) & 1`` = 1 for every value s of its first element."""
+def _update_of_zeros(x: jax.Array) -> jax.Array:
+  """``x`` (..., H, W) in a zero grid (..., H + 2, W + 2) at offset 1 in the last
+  two axes, the offset behind an ``optimization_barrier``."""
+  one = jax.lax.optimization_barrier(jnp.int32(1))
+  zeros = jnp.zeros(x.shape[:-2] + (x.shape[-2] + 2, x.shape[-1] + 2), x.dtype)
+  start = (jnp.int32(0),) * (x.ndim - 2) + (one, one)
+  return jax.lax.dynamic_update_slice(zeros, x, start)
+
+
+@custom_batching.custom_vmap
+def _update_of_zeros_batched(x):
+  return _update_of_zeros(x)
+
+
+@_update_of_zeros_batched.def_vmap
+def _update_of_zeros_vmap(axis_size, in_batched, x):
+  # jax batches a dynamic_update_slice as a scatter over every cell; one update of
+  # the batched grids at offset (0, 1, 1) is the same.
+  del axis_size
+  return _update_of_zeros(x), in_batched[0]
+
+
+@jax.custom_jvp
+def _zero_pad1(x):
+  return _update_of_zeros_batched(x)
+
+
+@_zero_pad1.defjvp
+def _zero_pad1_jvp(primals, tangents):
+  # A custom_vmap is not reverse-differentiable: the tangent is the plain pad.
+  (x,), (t,) = primals, tangents
+  return _zero_pad1(x), jnp.pad(t, [(0, 0)] * (x.ndim - 2) + [(1, 1), (1, 1)])
+
+
+def zero_pad1(x: jax.Array) -> jax.Array:
+  """``jnp.pad(x, 1)`` for (H, W) ``x`` (zeros beyond every edge), written as an
+  update of a zero grid at an offset of 1 that XLA cannot fold: the offset passes
+  through an ``optimization_barrier`` (the ``dynamic_pad`` workaround above; with it
+  off, ``jnp.pad``). Under ``vmap`` the update stays one update of the batched
+  grids, not a scatter; derivatives are those of the pad."""
   if not ACTIVE.dynamic_pad:
     return jnp.pad(x, 1)
-  first = source.reshape(-1)[0]
-  one = (first | 1) & 1
-  zeros = jnp.zeros(tuple(d + 2 for d in x.shape), x.dtype)
-  return jax.lax.dynamic_update_slice(zeros, x, (one,) * x.ndim)
+  return _zero_pad1(x)

@@ -123,12 +123,19 @@ def test_sum3_is_the_three_cell_sum_with_either_edge(shape, unpadded):
     xla_cpu.configure(**dataclasses.asdict(before))
 
 
-@pytest.mark.parametrize("first", [-1, 0, 7, -2**31, 2**31 - 1])
-def test_zero_pad1_is_a_zero_pad_whatever_its_source(first):
-  x = np.random.default_rng(1).random((4, 6)).astype(np.float32)
-  source = jax.numpy.full((3,), first, jax.numpy.int32)
-  got = jax.jit(xla_cpu.zero_pad1)(jax.numpy.asarray(x), source)
-  np.testing.assert_array_equal(np.asarray(got), np.pad(x, 1))
+def test_zero_pad1_is_a_zero_pad_and_stays_an_update_under_vmap():
+  x = np.random.default_rng(1).random((2, 4, 6)).astype(np.float32)
+  got = jax.jit(jax.vmap(xla_cpu.zero_pad1))(jax.numpy.asarray(x))
+  np.testing.assert_array_equal(np.asarray(got), np.pad(x, ((0, 0), (1, 1), (1, 1))))
+  np.testing.assert_array_equal(np.asarray(xla_cpu.zero_pad1(jax.numpy.asarray(x[0]))),
+                                np.pad(x[0], 1))
+  # jax's own batching of an update is a scatter over every cell.
+  jaxpr = str(jax.make_jaxpr(jax.vmap(xla_cpu.zero_pad1))(jax.numpy.asarray(x)))
+  assert "dynamic_update_slice" in jaxpr and "scatter" not in jaxpr
+  # Derivatives, also under vmap: those of the pad (d/dx sum(pad(x)^2) = 2 x).
+  loss = lambda v: jax.numpy.sum(xla_cpu.zero_pad1(v) ** 2)
+  np.testing.assert_allclose(np.asarray(jax.vmap(jax.grad(loss))(jax.numpy.asarray(x))),
+                             2 * x, rtol=1e-6)
 
 
 def test_unknown_or_non_bool_switches_are_refused():

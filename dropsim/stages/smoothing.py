@@ -156,11 +156,10 @@ def drain_and_smooth_pinned(config: SimConfig, params: Params, height: jax.Array
   The drained map is written once, padded (``xla_cpu.zero_pad1``), with the sign
   bit saying which side of the contact line a cell is on (+: under a drop, -:
   film; heights are >= 0, and a dry film cell is -0.0). One 3x3 pass then reads
-  both averages from it, where the
-  composition writes the drained map, pads it twice (all cells and drop cells) and
-  reads 18 taps: 0.71 -> 0.48 ms for the stage at 500^2 (best of interleaved runs,
-  /tmp/probe/cmp_smooth.py in the issue-9 note). The sums are taken in the same
-  order as ``box_average``, so the result is identical.
+  both averages from it, where the composition writes the drained map, pads it
+  twice (all cells and drop cells) and reads 18 taps: 0.71 -> 0.48 ms for the
+  stage at 500^2 (best of interleaved runs, the issue-9 note). The sums are taken
+  in the same order as ``box_average``, so the result is identical.
   """
   under = ids >= 0
   drained = drain(config, params, height, ~under)
@@ -168,7 +167,7 @@ def drain_and_smooth_pinned(config: SimConfig, params: Params, height: jax.Array
   if periodic.any_wrap(config):
     signed = periodic.pad1(config, signed, 0)
   else:  # as one pass, read once by the 3x3 pass (``xla_cpu``: ``dynamic_pad``)
-    signed = xla_cpu.zero_pad1(signed, ids)
+    signed = xla_cpu.zero_pad1(signed)
   drop_side = lambda t: ~jnp.signbit(t)
 
   def box(tap):
