@@ -32,6 +32,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from dropsim import xla_cpu
 from dropsim.types import SimConfig
 
 
@@ -97,8 +98,12 @@ def wrap_cells(config: SimConfig, xs: jax.Array, ys: jax.Array):
 def pad1(config: SimConfig, grid: jax.Array, value) -> jax.Array:
   """``grid`` (H, W) padded by one cell on every side: periodically along the
   wrapped axes, with ``value`` along the others. Without wrapping it is
-  ``jnp.pad(grid, 1, constant_values=value)``."""
+  ``jnp.pad(grid, 1, constant_values=value)``, written for a zero ``value`` as
+  ``xla_cpu.zero_pad1`` (an update of a zero grid XLA does not fold back into
+  its readers' inputs)."""
   if not any_wrap(config):
+    if isinstance(value, (int, float)) and value == 0:
+      return xla_cpu.zero_pad1(grid)
     return jnp.pad(grid, 1, constant_values=value)
   if config.wrap_y:
     grid = jnp.concatenate([grid[-1:], grid, grid[:1]], axis=0)

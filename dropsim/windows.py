@@ -343,13 +343,13 @@ def relabel(ids: jax.Array, moved: jax.Array, new_slot: jax.Array, *,
 
   Up to ``REMAP_UNROLL`` moved slots (nearly every step) are relabelled by that
   many compare-and-selects in one fused pass; a table look-up per cell (a gather,
-  2-3x slower on XLA:CPU) is used beyond. The passes run in while loops of zero or
-  one trip (``dropsim.xla_cpu``: ``one_trip_loops``), so the grid is skipped in
-  steps where nothing moved and updated in place. Where the old map is still
-  read, an update in place costs XLA a copy of it (0.05-0.07 ms at 500^2), more
-  than the compares: with ``map_still_read`` they run every step into a new map
-  (a slot that did not move matches no cell), and only the look-up is looped.
-  Under vmap a loop runs while any member needs it (the others keep their map).
+  2-3x slower on XLA:CPU) is used beyond. Each pass is skipped in steps that do
+  not need it, and updates the map in place (loops of zero or one trip, below).
+  Where the old map is still read, XLA copies it for that (0.05-0.07 ms at
+  500^2, more than the compares): with ``map_still_read`` the compares run every
+  step into a new map (a slot that did not move matches no cell), and only the
+  look-up is skipped. Under vmap a pass runs while any member needs it (the
+  others keep their map).
   """
   n = moved.shape[0]
   k = min(REMAP_UNROLL, n)

@@ -64,7 +64,9 @@ so a GPU run can measure without them:
   through an ``optimization_barrier``). The 500^2 step 2.04 ->
   1.85 ms in-process in a slow phase of the machine (``benchmarks/README.md``,
   "Fourth round"); with a constant offset XLA rewrites the update to the same
-  pad. Exact. Off: ``jnp.pad``.
+  pad. ``dropsim.periodic.pad1`` pads with zeros this way wherever no axis wraps,
+  so the paper's unpinned average (``smoothing.box_average``) is written the same.
+  Exact. Off: ``jnp.pad``.
 
 Switches: the environment variable ``DROPSIM_XLA_CPU_WORKAROUNDS=0`` (read at
 import) turns them all off; :func:`configure` sets them one by one in a running

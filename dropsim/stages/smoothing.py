@@ -153,7 +153,7 @@ def drain_and_smooth_pinned(config: SimConfig, params: Params, height: jax.Array
                             ids: jax.Array) -> jax.Array:
   """``smooth(drain(height, ids < 0), ids)`` with pinning, bit for bit, in fewer passes.
 
-  The drained map is written once, padded (``xla_cpu.zero_pad1``), with the sign
+  The drained map is written once, padded (``periodic.pad1``), with the sign
   bit saying which side of the contact line a cell is on (+: under a drop, -:
   film; heights are >= 0, and a dry film cell is -0.0). One 3x3 pass then reads
   both averages from it, where the composition writes the drained map, pads it
@@ -163,11 +163,7 @@ def drain_and_smooth_pinned(config: SimConfig, params: Params, height: jax.Array
   """
   under = ids >= 0
   drained = drain(config, params, height, ~under)
-  signed = jnp.where(under, drained, -drained)
-  if periodic.any_wrap(config):
-    signed = periodic.pad1(config, signed, 0)
-  else:  # as one pass, read once by the 3x3 pass (``xla_cpu``: ``dynamic_pad``)
-    signed = xla_cpu.zero_pad1(signed)
+  signed = periodic.pad1(config, jnp.where(under, drained, -drained), 0)
   drop_side = lambda t: ~jnp.signbit(t)
 
   def box(tap):
