@@ -18,10 +18,8 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import json
 import os
 import re
-import statistics
 import subprocess
 import sys
 import tempfile
@@ -29,6 +27,9 @@ import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 REPO = os.path.dirname(HERE)
+sys.path.insert(0, HERE)
+
+import harness  # noqa: E402  (this checkout's: machine info, summaries, JSON)
 
 
 def export(rev: str, label: str, into: str) -> str:
@@ -56,7 +57,7 @@ def export(rev: str, label: str, into: str) -> str:
     with open(path) as fh:
       text = fh.read()
     for pattern, repl in rules:
-      text = re.sub(pattern, repl, text, flags=re.M)
+      text = re.sub(pattern, repl, text, flags=re.MULTILINE)
     name = os.path.basename(path)[:-3]
     if os.path.dirname(path) == bench:
       path = os.path.join(bench, f"{name}_{label}.py")
@@ -104,21 +105,17 @@ def main(argv=None):
       t = time.perf_counter()
       jax.block_until_ready(f(p, s0))
       times[rev].append((time.perf_counter() - t) / a.steps * 1e3)
-  first = statistics.median(times[a.revs[0]])
-  rows = []
+  summary = {rev: harness.summarize(ts, scale=1.0) for rev, ts in times.items()}
+  first = summary[a.revs[0]]["median"]
   print(f"{a.size}^2, {a.drops} drops, {a.rounds} interleaved rounds of {a.steps} steps, "
         f"load {os.getloadavg()[0]:.1f}")
-  for rev, ts in times.items():
-    ts = sorted(ts)
-    row = dict(rev=rev, median_ms=statistics.median(ts), q25_ms=ts[len(ts) // 4],
-               min_ms=ts[0], ratio=statistics.median(ts) / first)
-    rows.append(row)
-    print(f"  {rev:12s} median {row['median_ms']:.3f}  q25 {row['q25_ms']:.3f}  "
-          f"min {row['min_ms']:.3f} ms   {row['ratio']:.3f} x")
-  if a.json:
-    with open(a.json, "w") as fh:
-      json.dump(dict(size=a.size, drops=a.drops, rounds=a.rounds, steps=a.steps,
-                     load=os.getloadavg()[0], rows=rows), fh, indent=1)
+  for rev, s in summary.items():
+    s["ratio"] = s["median"] / first
+    print(f"  {rev:12s} median {s['median']:.3f}  q25 {s['q25']:.3f}  "
+          f"min {s['min']:.3f} ms   {s['ratio']:.3f} x")
+  harness.write_json(a.json, dict(
+      size=a.size, drops=a.drops, capacity=a.capacity, rounds=a.rounds, steps=a.steps,
+      step_ms=summary, machine=harness.machine_info(), code=harness.code_version()))
 
 
 if __name__ == "__main__":
