@@ -59,13 +59,13 @@ so a GPU run can measure without them:
   wrote the rsqrt factor apart for its second reader, and the 3x3 pass read the
   centre cell again from the height, the key grid and that factor (XLA folds a
   slice of a pad back to the operand). :func:`zero_pad1` writes the map into a
-  zero grid with a ``dynamic_update_slice`` at an offset XLA cannot fold: one
-  pass less, and the 3x3 pass reads only the padded map (the offset, 1, passes
-  through an ``optimization_barrier``). The 500^2 step 2.04 ->
-  1.85 ms in-process in a slow phase of the machine (``benchmarks/README.md``,
-  "Fourth round"); with a constant offset XLA rewrites the update to the same
-  pad. ``dropsim.periodic.pad1`` pads with zeros this way wherever no axis wraps,
-  so the paper's unpinned average (``smoothing.box_average``) is written the same.
+  zero grid with a ``dynamic_update_slice`` at an offset XLA cannot fold (1,
+  through an ``optimization_barrier``; a plain constant offset is rewritten to
+  the same pad): one pass less, and the 3x3 pass reads only the padded map. The
+  500^2 step in-process: 2.04 -> 1.85 ms in a slow phase of the machine, 4.97 ->
+  4.49 under load 5 (``benchmarks/README.md``, "Fourth round").
+  ``dropsim.periodic.pad1`` pads with zeros this way wherever no axis wraps, so
+  the paper's unpinned average (``smoothing.box_average``) is written the same.
   Exact. Off: ``jnp.pad``.
 
 Switches: the environment variable ``DROPSIM_XLA_CPU_WORKAROUNDS=0`` (read at
