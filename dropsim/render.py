@@ -463,14 +463,12 @@ def _table_jit(opts: RenderOptions, envmap, geometry) -> Array:
 
 # The shader -------------------------------------------------------------------------
 
-_FLAT = jax.lax.GatherDimensionNumbers(offset_dims=(2,), collapsed_slice_dims=(0,),
-                                       start_index_map=(0,))
-
-
 def _texels(image: Array, index: Array, channels: int) -> Array:
-  """image (n, C) rows at int32 ``index`` (rows, cols), their first ``channels``
-  channels: (rows, cols, channels). The caller keeps ``index`` in bounds."""
-  return jax.lax.gather(image, index[..., None], _FLAT, slice_sizes=(1, channels),
+  """image (n, C) rows at int32 ``index`` (any shape), their first ``channels``
+  channels: index.shape + (channels,). The caller keeps ``index`` in bounds."""
+  flat = jax.lax.GatherDimensionNumbers(offset_dims=(index.ndim,), collapsed_slice_dims=(0,),
+                                        start_index_map=(0,))
+  return jax.lax.gather(image, index[..., None], flat, slice_sizes=(1, channels),
                         mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS)
 
 
@@ -498,23 +496,27 @@ def _corner(coord: Array, n: int) -> tuple[Array, Array]:
   return jnp.clip(low.astype(jnp.int32), 0, n - 2), coord - low
 
 
-def _pixel_terms(opts: RenderOptions, height: Array, shading: Array) -> tuple[Array, ...]:
+def _pixel_terms(opts: RenderOptions, h: Array, dx: Array, dy: Array, x: Array, y: Array,
+                 shading: Array, frame: tuple[int, int]) -> tuple[Array, ...]:
   """Everything a pixel needs that does not depend on the colour channel: the
   refracted background's corner and weights, the shading table's corner and
-  weights, wet, the transmitted factor and (with ``blur``) the focus weight."""
+  weights, wet, the transmitted factor and (with ``blur``) the focus weight.
+
+  ``h``, ``dx``, ``dy``: the pixels' heights and §7's central differences, cells;
+  ``x``, ``y``: their column and row in the (rows, cols) ``frame`` (float32, any
+  shapes that broadcast with ``h``, as every term does)."""
   s = opts.scale
-  rows, cols = height.shape
+  rows, cols = frame
   texels = shading.shape[0]
   with jax.named_scope("normal_map"):
-    dx, dy = _gradients(height)
     # n = (-dx, -dy, 2l) / |.| with l = 1 / scale cells (§7)
     inv = jax.lax.rsqrt(dx * dx + dy * dy + (2.0 / s) ** 2)
     nx, ny = -dx * inv, -dy * inv
-    wet = 1.0 - jnp.exp(-height / opts.wet_height)
+    wet = 1.0 - jnp.exp(-h / opts.wet_height)
   with jax.named_scope("refraction"):
     shift = opts.refraction * s
-    x0, fx = _corner(jnp.arange(cols, dtype=jnp.float32)[None, :] - shift * nx, cols)
-    y0, fy = _corner(jnp.arange(rows, dtype=jnp.float32)[:, None] - shift * ny, rows)
+    x0, fx = _corner(x - shift * nx, cols)
+    y0, fy = _corner(y - shift * ny, rows)
     background_at = y0 * cols + x0
   with jax.named_scope("fresnel_and_envmap"):
     half = 0.5 * (texels - 1)
@@ -525,20 +527,26 @@ def _pixel_terms(opts: RenderOptions, height: Array, shading: Array) -> tuple[Ar
     water = 1.0 - wet * (1.0 - transmitted)  # 1 where dry
   terms = (background_at, fx, fy, table_at, fu, fv, wet, water)
   if opts.blur > 0:  # out of focus, except through the drops, which focus it
-    terms += (1.0 - jnp.exp(-(height / opts.focus_height) ** 2),)
+    terms += (1.0 - jnp.exp(-(h / opts.focus_height) ** 2),)
   return terms
 
 
-def _shade(opts: RenderOptions, height: Array, background: Array, defocused: Array,
-           shading: Array) -> Array:
-  s = opts.scale
-  height = jnp.maximum(height, 0.0)
-  if s > 1:
-    rows, cols = height.shape[0] * s, height.shape[1] * s
-    height = jnp.maximum(jax.image.resize(height, (rows, cols), method="cubic"), 0.0)
+def _full_frame_terms(opts: RenderOptions, height: Array, shading: Array) -> tuple[Array, ...]:
   rows, cols = height.shape
+  with jax.named_scope("normal_map"):
+    dx, dy = _gradients(height)
+  x = jnp.arange(cols, dtype=jnp.float32)[None, :]
+  y = jnp.arange(rows, dtype=jnp.float32)[:, None]
+  return _pixel_terms(opts, height, dx, dy, x, y, shading, (rows, cols))
+
+
+def _colour(opts: RenderOptions, terms: tuple[Array, ...], background: Array,
+            defocused: Array, shading: Array) -> Array:
+  """The pixels' RGB, (..., 3) in [0, 1], from their ``_pixel_terms``: the refracted
+  background (sharp through drops, ``defocused`` elsewhere) through the water, plus
+  the table's reflection and glint."""
+  cols = background.shape[1]
   texels = shading.shape[0]
-  terms = xla_cpu.own_kernel(functools.partial(_pixel_terms, opts), shading, height, shading)
   background_at, fx, fy, table_at, fu, fv, wet, water = terms[:8]
   with jax.named_scope("refraction"):
     seen = _lerp(background.reshape(-1, 3), background_at, fx, fy, cols, 3)
@@ -551,6 +559,147 @@ def _shade(opts: RenderOptions, height: Array, background: Array, defocused: Arr
   tint = 1.0 + wet * (jnp.asarray(opts.tint, jnp.float32) - 1.0)
   colour = seen * water[..., None] * tint + wet * reflected
   return jnp.clip(colour, 0.0, 1.0)
+
+
+def _shade_full(opts: RenderOptions, height: Array, background: Array, defocused: Array,
+                shading: Array) -> Array:
+  """Every pixel of the (rows, cols) height map (cells, >= 0, at frame resolution)
+  through the shader: (rows, cols, 3)."""
+  height = jnp.maximum(height, 0.0)
+  terms = xla_cpu.own_kernel(functools.partial(_full_frame_terms, opts), shading, height,
+                             shading)
+  return _colour(opts, terms, background, defocused, shading)
+
+
+# Dry tiles: where the pane is dry and flat, the frame is the background -------------
+
+#: Tiles of the shader's work list per pass of its loop (``_shade_tiles``).
+TILES_PER_PASS = 256
+
+
+def _tile_side(n: int) -> int | None:
+  """A tile side for an axis of n pixels: the first of 4, 5, 6, 8, 3 that divides
+  n, or None (the frame is then shaded whole)."""
+  return next((t for t in (4, 5, 6, 8, 3) if n % t == 0 and n >= 2 * t), None)
+
+
+def _shade_tiles(opts: RenderOptions, height: Array, background: Array, defocused: Array,
+                 shading: Array) -> Array:
+  """``_shade_full`` through the tiles that need the shader only.
+
+  A pixel whose height and its four neighbours' are 0 is dry and flat: its normal
+  is (0, 0, 1), so its refraction reads its own pixel with weights 0 and wet = 0,
+  and its colour is the (defocused) background's, exactly. The frame starts as
+  that; the tiles (``_tile_side`` per axis) with a pixel that is not so are listed
+  (a prefix sum over the tiles, not the pixels), and a loop shades
+  ``TILES_PER_PASS`` of them per pass (their heights gathered with a 1-pixel
+  ring, edge pixels repeated as ``_gradients`` does) and writes them into the
+  frame. A rain frame has ~10 % wet pixels; at 4x4 ~25 % of the tiles."""
+  rows, cols = height.shape
+  ty, tx = _tile_side(rows), _tile_side(cols)
+  nty, ntx = rows // ty, cols // tx
+  n_tiles = nty * ntx
+  per_pass = min(TILES_PER_PASS, n_tiles)
+  dry_colour = defocused if opts.blur > 0 else background
+  with jax.named_scope("dry_tiles"):
+    # A tile needs the shader if a pixel of it or of the ring around it is not 0:
+    # the maximum over the tile's rows and the rows either side, then the same
+    # over columns (a NaN height propagates and counts as wet).
+    ring = _ring_max(_ring_max(height, ty).T, tx).T  # (nty, ntx)
+    busy = ~(jnp.maximum(ring, 0.0) == 0)  # heights below 0 are drawn as 0
+    count = jnp.sum(busy, dtype=jnp.int32)
+    passes = (count + per_pass - 1) // per_pass
+    todo = _listed(busy, n_tiles + per_pass)  # then n_tiles: none
+  frame0 = jnp.clip(dry_colour, 0.0, 1.0)
+  flat_height = height.reshape(-1)
+  ring_y = jnp.arange(-1, ty + 1, dtype=jnp.int32)[None, :, None]
+  ring_x = jnp.arange(-1, tx + 1, dtype=jnp.int32)[None, None, :]
+
+  def one_pass(k, frame):
+    tile = jax.lax.dynamic_slice(todo, (k * per_pass,), (per_pass,))
+    none = tile >= n_tiles
+    tile = jnp.minimum(tile, n_tiles - 1)
+    r0, c0 = (tile // ntx) * ty, (tile % ntx) * tx  # (per_pass,)
+    r = jnp.clip(r0[:, None, None] + ring_y, 0, rows - 1)
+    c = jnp.clip(c0[:, None, None] + ring_x, 0, cols - 1)
+    patch = jnp.maximum(_texels(flat_height[:, None], r * cols + c, 1)[..., 0], 0.0)
+    # (n, ty + 2, tx + 2)
+
+    def terms(patch, r0, c0, shading):
+      h = patch[:, 1:-1, 1:-1]
+      dx = patch[:, 1:-1, 2:] - patch[:, 1:-1, :-2]
+      dy = patch[:, 2:, 1:-1] - patch[:, :-2, 1:-1]
+      x = (c0[:, None, None] + ring_x[:, :, 1:-1]).astype(jnp.float32)
+      y = (r0[:, None, None] + ring_y[:, 1:-1, :]).astype(jnp.float32)
+      return _pixel_terms(opts, h, dx, dy, x, y, shading, (rows, cols))
+
+    pixel = xla_cpu.own_kernel(terms, shading, patch, r0, c0, shading)
+    colour = _colour(opts, pixel, background, defocused, shading)  # (n, ty, tx, 3)
+    at = jnp.stack([jnp.where(none, rows, r0), c0], axis=-1)  # rows: dropped
+    return jax.lax.scatter(
+        frame, at, colour.astype(frame.dtype),
+        jax.lax.ScatterDimensionNumbers(update_window_dims=(1, 2, 3),
+                                        inserted_window_dims=(),
+                                        scatter_dims_to_operand_dims=(0, 1)),
+        indices_are_sorted=True, unique_indices=True,
+        mode=jax.lax.GatherScatterMode.FILL_OR_DROP)
+
+  return jax.lax.fori_loop(0, passes, one_pass, frame0)
+
+
+def _ring_max(x: Array, t: int) -> Array:
+  """(n * t, m) -> (n, m): the maximum over each run of t rows and the row on
+  either side of it (none beyond the edges)."""
+  xr = x.reshape(x.shape[0] // t, t, x.shape[1])
+  edge = jnp.zeros((1, x.shape[1]), x.dtype)
+  above = jnp.concatenate([edge, xr[:-1, -1]], 0)
+  below = jnp.concatenate([xr[1:, 0], edge], 0)
+  return jnp.maximum(jnp.max(xr, axis=1), jnp.maximum(above, below))
+
+
+def _listed(mask: Array, size: int) -> Array:
+  """(size,) int32: the flat indices of the True entries of the 2-D ``mask`` in
+  order, then ``mask.size``. The ranks are prefix sums written as two products
+  with triangular matrices of ones (along each row, then over the row totals):
+  exact in float32 below 2^24 entries, and 0.15 against 0.45 ms for
+  ``_util.prefix_sum``'s masked reductions over 125 x 125 tiles."""
+  rows, cols = mask.shape
+  n = rows * cols
+  upto = lambda k, strict: (jnp.arange(k)[:, None] < jnp.arange(k)[None, :] + int(not strict)
+                            ).astype(jnp.float32)  # [i, j]: i <= j (i < j if strict)
+  within = mask.astype(jnp.float32) @ upto(cols, False)
+  before = within[:, -1] @ upto(rows, True)
+  rank = (within + before[:, None]).reshape(-1).astype(jnp.int32) - 1
+  flat = mask.reshape(-1)
+  at = jnp.where(flat & (rank < size), rank, size)
+  return jnp.full((size,), n, jnp.int32).at[at].set(jnp.arange(n, dtype=jnp.int32),
+                                                     mode="drop", unique_indices=True)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _shade_skipping_dry(opts: RenderOptions, height: Array, background: Array,
+                        defocused: Array, shading: Array) -> Array:
+  return _shade_tiles(opts, height, background, defocused, shading)
+
+
+@_shade_skipping_dry.defjvp
+def _shade_skipping_dry_jvp(opts, primals, tangents):
+  # The derivative is the whole frame's: wet = 1 - exp(-H / wet_height) has a
+  # slope at H = 0, so a dry pixel's colour does depend on its height.
+  return jax.jvp(functools.partial(_shade_full, opts), primals, tangents)
+
+
+def _shade(opts: RenderOptions, height: Array, background: Array, defocused: Array,
+           shading: Array) -> Array:
+  s = opts.scale
+  if s > 1:
+    rows, cols = height.shape[0] * s, height.shape[1] * s
+    height = jax.image.resize(jnp.maximum(height, 0.0), (rows, cols), method="cubic")
+  # both paths draw heights below 0 as 0 (jnp.maximum(height, 0))
+  rows, cols = height.shape
+  if xla_cpu.ACTIVE.dry_tiles and _tile_side(rows) and _tile_side(cols):
+    return _shade_skipping_dry(opts, height, background, defocused, shading)
+  return _shade_full(opts, height, background, defocused, shading)
 
 
 def to_uint8(frame: Array) -> Array:

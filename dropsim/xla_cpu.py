@@ -103,6 +103,7 @@ class Workarounds:
   unpadded_stencils: bool = True
   dynamic_pad: bool = True
   padded_erosion: bool = True
+  dry_tiles: bool = True
 
 
 def _from_environment() -> Workarounds:
@@ -110,7 +111,7 @@ def _from_environment() -> Workarounds:
   if value not in ("0", "1", "false", "true", "off", "on"):
     raise ValueError(f"DROPSIM_XLA_CPU_WORKAROUNDS={value!r}: use 1 (on) or 0 (off)")
   on = value in ("1", "true", "on")
-  return Workarounds(on, on, on, on, on, on, on, on)
+  return Workarounds(on, on, on, on, on, on, on, on, on)
 
 
 ACTIVE = _from_environment()
@@ -119,8 +120,8 @@ ACTIVE = _from_environment()
 def configure(**flags: bool) -> Workarounds:
   """Sets workarounds by name (``unrolled_threefry``, ``computed_once``,
   ``one_trip_loops``, ``own_kernel``, ``blocked_prefix_sums``,
-  ``unpadded_stencils``, ``dynamic_pad``, ``padded_erosion``) and clears jax's
-  caches so that the next calls retrace.
+  ``unpadded_stencils``, ``dynamic_pad``, ``padded_erosion``, ``dry_tiles``) and
+  clears jax's caches so that the next calls retrace.
   Returns the settings before the change (pass them back to restore)."""
   names = {f.name for f in dataclasses.fields(Workarounds)}
   unknown = sorted(set(flags) - names)
