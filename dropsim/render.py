@@ -603,9 +603,8 @@ def _shade_tiles(opts: RenderOptions, height: Array, background: Array, defocuse
   dry_colour = defocused if opts.blur > 0 else background
   with jax.named_scope("dry_tiles"):
     # A tile needs the shader if a pixel of it or of the ring around it is not 0:
-    # the maximum over the tile's rows and the rows either side, then the same
-    # over columns (a NaN height propagates and counts as wet).
-    ring = _ring_max(_ring_max(height, ty).T, tx).T  # (nty, ntx)
+    # the maximum over the tile and its ring (a NaN height propagates: wet).
+    ring = _ring_max(height, ty, tx)  # (nty, ntx)
     busy = ~(jnp.maximum(ring, 0.0) == 0)  # heights below 0 are drawn as 0
     count = jnp.sum(busy, dtype=jnp.int32)
     passes = (count + per_pass - 1) // per_pass
@@ -647,14 +646,19 @@ def _shade_tiles(opts: RenderOptions, height: Array, background: Array, defocuse
   return jax.lax.fori_loop(0, passes, one_pass, frame0)
 
 
-def _ring_max(x: Array, t: int) -> Array:
-  """(n * t, m) -> (n, m): the maximum over each run of t rows and the row on
-  either side of it (none beyond the edges)."""
-  xr = x.reshape(x.shape[0] // t, t, x.shape[1])
+def _ring_max(x: Array, ty: int, tx: int) -> Array:
+  """(n * ty, m * tx) -> (n, m): the maximum over each ty x tx tile and the ring of
+  pixels around it (none beyond the edges): over rows first, then columns."""
+  xr = x.reshape(x.shape[0] // ty, ty, x.shape[1])
   edge = jnp.zeros((1, x.shape[1]), x.dtype)
   above = jnp.concatenate([edge, xr[:-1, -1]], 0)
   below = jnp.concatenate([xr[1:, 0], edge], 0)
-  return jnp.maximum(jnp.max(xr, axis=1), jnp.maximum(above, below))
+  r = jnp.maximum(jnp.max(xr, axis=1), jnp.maximum(above, below))  # (n, m * tx)
+  rr = r.reshape(r.shape[0], r.shape[1] // tx, tx)
+  edge = jnp.zeros((r.shape[0], 1), x.dtype)
+  left = jnp.concatenate([edge, rr[:, :-1, -1]], 1)
+  right = jnp.concatenate([rr[:, 1:, 0], edge], 1)
+  return jnp.maximum(jnp.max(rr, axis=2), jnp.maximum(left, right))
 
 
 def _listed(mask: Array, size: int) -> Array:

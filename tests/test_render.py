@@ -1,5 +1,6 @@
 """§7, Fig. 16: the normal map and the renderer (Fresnel, envmap, refraction)."""
 
+import dataclasses
 import functools
 import importlib
 import math
@@ -11,6 +12,7 @@ import numpy as np
 import pytest
 
 import dropsim
+from dropsim import xla_cpu
 
 # dropsim.render is the function; the module is reached through sys.modules.
 R = importlib.import_module("dropsim.render")
@@ -147,6 +149,40 @@ def test_a_drop_changes_the_pixels_under_it_and_only_near_it(scale):
   # support (2 cells) when scale > 1.
   reach = r + 1.0 if scale == 1 else r + 2.0 + 1.0 / scale
   assert not changed[dist > reach].any()  # and nowhere else
+
+
+@pytest.mark.parametrize("options", [{}, dict(blur=1.5), dict(scale=2)])
+def test_skipping_dry_tiles_leaves_the_frame_as_if_every_pixel_were_shaded(
+    monkeypatch, options):
+  """The shader runs on the 4x4 tiles that hold water or border it, 7 tiles a pass
+  here (several passes, the last one part full); the other pixels are the
+  background. The frame is the one of shading every pixel (xla_cpu: dry_tiles)."""
+  h = np.array(hemisphere(CONFIG, 30.0, 12.0, 5.0))
+  h[7, 8] = 0.5  # a lone wet pixel on a tile's corner: its neighbours in 3 other tiles
+  h[0, 47] = 0.3  # the pane's corner and edge
+  h[39, 20] = 0.2
+  h[20, 40] = -1.0  # drawn as 0
+  if "scale" not in options:  # (upsampling spreads a NaN over the frame)
+    h[30, 2] = np.nan  # not hidden: NaN where every pixel is shaded, too
+  bg = jnp.asarray(R.builtin_background("checker", CONFIG.height * options.get("scale", 1),
+                                        CONFIG.width * options.get("scale", 1)))
+  monkeypatch.setattr(R, "TILES_PER_PASS", 7)
+  jax.clear_caches()  # read when traced
+  tiled = np.asarray(draw(CONFIG, jnp.asarray(h), bg, **options))
+  before = xla_cpu.configure(dry_tiles=False)
+  try:
+    full = np.asarray(draw(CONFIG, jnp.asarray(h), bg, **options))
+  finally:
+    xla_cpu.configure(**dataclasses.asdict(before))
+  assert np.isnan(full).any() == ("scale" not in options) and np.isfinite(full).mean() > 0.95
+  np.testing.assert_allclose(tiled, full, rtol=0, atol=1e-6)  # NaN where NaN
+  if not options:
+    expected = np.asarray(bg)
+    # The lone pixel's neighbour below lies in the next tile row: refracted, so
+    # not its own background pixel; two pixels away the pane is flat and dry.
+    assert np.abs(tiled[8, 8] - expected[8, 8]).max() > 0.05
+    np.testing.assert_array_equal(tiled[7, 10], expected[7, 10])
+    np.testing.assert_array_equal(tiled[20, 40], expected[20, 40])
 
 
 def test_drops_bend_the_background_like_lenses():

@@ -55,7 +55,8 @@ def test_a_run_is_bit_identical_without_the_workarounds():
   before = xla_cpu.configure(unrolled_threefry=False, computed_once=False,
                              one_trip_loops=False, own_kernel=False,
                              blocked_prefix_sums=False, unpadded_stencils=False,
-                             dynamic_pad=False, padded_erosion=False)
+                             dynamic_pad=False, padded_erosion=False,
+                             dry_tiles=False)
   try:
     assert not any(xla_cpu.settings().values())
     digest, _ = run_digest()
