@@ -18,7 +18,8 @@ time apart (``common.compile_timed``), median and quartiles of many repeats:
   blurred background computed once and passed as ``defocused`` (as the CLI does);
 * ``frame_blur_inline``: ``blur`` with the blur recomputed inside the call;
 * ``cli_frame``: what ``dropsim run`` does per frame: ``blur`` 3, the blurred
-  background and the shading table made once, uint8, copied to the host.
+  background and the shading table made once, uint8 (``render_uint8``), copied
+  to the host.
 """
 
 from __future__ import annotations
@@ -99,8 +100,8 @@ def main(argv=None):
                               min_seconds=args.min_seconds)
     results[name] = dict(ms=common.summarize(times), compile=ctime)
 
-  cli_frame = jax.jit(lambda h, b, d, t: R.to_uint8(
-      dropsim.render(config, h, b, defocused=d, shading=t, blur=3.0)))
+  cli_frame = jax.jit(lambda h, b, d, t: R.render_uint8(config, h, b, defocused=d, shading=t,
+                                                       blur=3.0))
   jax.block_until_ready(cli_frame(height, bg, defocused, shading_blur))
   times = common.time_calls(lambda *a: np.asarray(cli_frame(*a)), height, bg, defocused,
                             shading_blur, repeats=args.repeats, min_seconds=args.min_seconds)

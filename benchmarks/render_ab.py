@@ -15,7 +15,8 @@ medians. Per version:
 * ``frame_shading``: the same with the table made once and passed (``shading=``);
   a version without tables repeats ``frame``;
 * ``cli_frame``: what ``dropsim run`` does per frame: ``blur`` 3, the blurred
-  background (and table) made once, uint8, copied to the host.
+  background (and table) made once, uint8 (``render_uint8`` where the version has
+  it, else ``to_uint8(render(...))``), copied to the host.
 
 It also prints the mean absolute difference of the two uint8 frames, in levels.
 """
@@ -54,8 +55,12 @@ def cases(m, config, height, bg, env):
     return {"frame": (frame, (height, bg, env)), "frame_shading": (frame, (height, bg, env)),
             "cli_frame": (cli, (height, bg, env, d))}
   shaded = jax.jit(lambda h, b, t: m.render(config, h, b, shading=t))
-  cli = jax.jit(lambda h, b, d, t: m.to_uint8(m.render(config, h, b, defocused=d, shading=t,
-                                                       blur=3.0)))
+  if hasattr(m, "render_uint8"):  # what dropsim run calls
+    cli = jax.jit(lambda h, b, d, t: m.render_uint8(config, h, b, defocused=d, shading=t,
+                                                    blur=3.0))
+  else:
+    cli = jax.jit(lambda h, b, d, t: m.to_uint8(m.render(config, h, b, defocused=d, shading=t,
+                                                         blur=3.0)))
   return {"frame": (frame, (height, bg, env)),
           "frame_shading": (shaded, (height, bg, table(env))),
           "cli_frame": (cli, (height, bg, d, table(env, blur=3.0)))}

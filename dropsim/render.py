@@ -66,8 +66,8 @@ from dropsim.types import SimConfig, State
 Array = jax.Array
 
 __all__ = ["BACKGROUNDS", "ENVMAPS", "SHADING_TEXELS", "RenderOptions", "blur_background",
-           "builtin_background", "builtin_envmap", "normal_map", "render", "sample_envmap",
-           "shading_table", "to_uint8"]
+           "builtin_background", "builtin_envmap", "normal_map", "render", "render_uint8",
+           "sample_envmap", "shading_table", "to_uint8"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -298,6 +298,23 @@ def render(config: SimConfig, state, background=None, envmap=None, *, defocused=
   ``vmap`` over states (``jax.vmap(lambda s: render(config, s))``); differentiable
   with respect to ``state.height``, ``background`` and ``envmap``.
   """
+  return _render(config, *_arguments(config, state, background, envmap, defocused, shading,
+                                     options), uint8=False)
+
+
+def render_uint8(config: SimConfig, state, background=None, envmap=None, *, defocused=None,
+                 shading=None, **options: Any) -> Array:
+  """``to_uint8(render(...))``, the same bytes, without a float32 frame in between:
+  the dry pane's pixels and the shaded tiles are written as uint8 directly (what
+  ``dropsim run`` writes per frame). Same arguments as :func:`render`; (rows, cols,
+  3) uint8. Not differentiable (integers)."""
+  return _render(config, *_arguments(config, state, background, envmap, defocused, shading,
+                                     options), uint8=True)
+
+
+def _arguments(config, state, background, envmap, defocused, shading, options):
+  """``render``'s checks and defaults: (opts, height, background, envmap, defocused,
+  shading, geometry) for ``_render``."""
   opts = RenderOptions(**options)
   height = _height_of(config, state)
   shape = opts.frame_shape(config)
@@ -310,7 +327,7 @@ def render(config: SimConfig, state, background=None, envmap=None, *, defocused=
     shading = _builtin_on_device("shading", "sky", opts, SHADING_TEXELS)
   elif shading is None:
     geometry = _geometry_on_device(opts, SHADING_TEXELS, *np.shape(envmap)[:2])
-  return _render(config, opts, height, background, envmap, defocused, shading, geometry)
+  return opts, height, background, envmap, defocused, shading, geometry
 
 
 @functools.lru_cache(maxsize=8)
@@ -328,9 +345,9 @@ def _builtin_shading(name: str, opts: RenderOptions, texels: int) -> np.ndarray:
   return np.asarray(_table_jit(opts, envmap, _geometry_on_device(opts, texels, *envmap.shape[:2])))
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1), inline=True)
+@functools.partial(jax.jit, static_argnums=(0, 1), static_argnames=("uint8",), inline=True)
 def _render(config: SimConfig, opts: RenderOptions, height: Array, background, envmap,
-            defocused, shading, geometry) -> Array:
+            defocused, shading, geometry, *, uint8: bool) -> Array:
   """``render`` after its checks; jitted once per (config, options, shapes)."""
   shape = opts.frame_shape(config)
   background = _fit_image(background, shape, "background")
@@ -348,8 +365,8 @@ def _render(config: SimConfig, opts: RenderOptions, height: Array, background, e
   else:
     defocused = background
   if height.ndim == 3:  # a batch of height maps: one frame each
-    return jax.vmap(lambda h: _shade(opts, h, background, defocused, shading))(height)
-  return _shade(opts, height, background, defocused, shading)
+    return jax.vmap(lambda h: _shade(opts, h, background, defocused, shading, uint8))(height)
+  return _shade(opts, height, background, defocused, shading, uint8)
 
 
 def blur_background(background, sigma: float) -> Array:
@@ -584,7 +601,7 @@ def _tile_side(n: int) -> int | None:
 
 
 def _shade_tiles(opts: RenderOptions, height: Array, background: Array, defocused: Array,
-                 shading: Array) -> Array:
+                 shading: Array, output=lambda colour: colour) -> Array:
   """``_shade_full`` through the tiles that need the shader only.
 
   A pixel whose height and its four neighbours' are 0 is dry and flat: its normal
@@ -594,7 +611,9 @@ def _shade_tiles(opts: RenderOptions, height: Array, background: Array, defocuse
   (a prefix sum over the tiles, not the pixels), and a loop shades
   ``TILES_PER_PASS`` of them per pass (their heights gathered with a 1-pixel
   ring, edge pixels repeated as ``_gradients`` does) and writes them into the
-  frame. A rain frame has ~10 % wet pixels; at 4x4 ~25 % of the tiles."""
+  frame. A rain frame has ~10 % wet pixels; at 4x4 ~25 % of the tiles.
+  ``output`` maps colours in [0, 1] to the frame's pixels (``to_uint8``: a uint8
+  frame, written once)."""
   rows, cols = height.shape
   ty, tx = _tile_side(rows), _tile_side(cols)
   nty, ntx = rows // ty, cols // tx
@@ -609,7 +628,7 @@ def _shade_tiles(opts: RenderOptions, height: Array, background: Array, defocuse
     count = jnp.sum(busy, dtype=jnp.int32)
     passes = (count + per_pass - 1) // per_pass
     todo = _listed(busy, n_tiles + per_pass)  # then n_tiles: none
-  frame0 = jnp.clip(dry_colour, 0.0, 1.0)
+  frame0 = output(jnp.clip(dry_colour, 0.0, 1.0))
   flat_height = height.reshape(-1)
   ring_y = jnp.arange(-1, ty + 1, dtype=jnp.int32)[None, :, None]
   ring_x = jnp.arange(-1, tx + 1, dtype=jnp.int32)[None, None, :]
@@ -636,7 +655,7 @@ def _shade_tiles(opts: RenderOptions, height: Array, background: Array, defocuse
     colour = _colour(opts, pixel, background, defocused, shading)  # (n, ty, tx, 3)
     at = jnp.stack([jnp.where(none, rows, r0), c0], axis=-1)  # rows: dropped
     return jax.lax.scatter(
-        frame, at, colour.astype(frame.dtype),
+        frame, at, output(colour),
         jax.lax.ScatterDimensionNumbers(update_window_dims=(1, 2, 3),
                                         inserted_window_dims=(),
                                         scatter_dims_to_operand_dims=(0, 1)),
@@ -694,7 +713,7 @@ def _shade_skipping_dry_jvp(opts, primals, tangents):
 
 
 def _shade(opts: RenderOptions, height: Array, background: Array, defocused: Array,
-           shading: Array) -> Array:
+           shading: Array, uint8: bool = False) -> Array:
   s = opts.scale
   if s > 1:
     rows, cols = height.shape[0] * s, height.shape[1] * s
@@ -702,8 +721,11 @@ def _shade(opts: RenderOptions, height: Array, background: Array, defocused: Arr
   # both paths draw heights below 0 as 0 (jnp.maximum(height, 0))
   rows, cols = height.shape
   if xla_cpu.ACTIVE.dry_tiles and _tile_side(rows) and _tile_side(cols):
+    if uint8:
+      return _shade_tiles(opts, height, background, defocused, shading, to_uint8)
     return _shade_skipping_dry(opts, height, background, defocused, shading)
-  return _shade_full(opts, height, background, defocused, shading)
+  frame = _shade_full(opts, height, background, defocused, shading)
+  return to_uint8(frame) if uint8 else frame
 
 
 def to_uint8(frame: Array) -> Array:

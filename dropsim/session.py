@@ -40,7 +40,7 @@ import numpy as np
 
 from dropsim import checkpoint, config as _config, media, metrics
 from dropsim.pipeline import rollout, stamped_height
-from dropsim.render import blur_background, render, shading_table, to_uint8
+from dropsim.render import blur_background, render_uint8, shading_table
 from dropsim.state import add_drops, init, live_count
 from dropsim.types import Params, SimConfig, State
 
@@ -235,15 +235,15 @@ def _defocus(backgrounds, sigma):
 def _tiled_frame(config, options, tiles, height, backgrounds, defocused, shading):
   """One uint8 frame: the pane rendered over each background, tiled rows x cols."""
   kwargs = dataclasses.asdict(options)
-  frames = jax.vmap(lambda b, d: render(config, height, b, defocused=d, shading=shading,
-                                        **kwargs))(backgrounds, defocused)
+  frames = jax.vmap(lambda b, d: render_uint8(config, height, b, defocused=d, shading=shading,
+                                              **kwargs))(backgrounds, defocused)
   rows, cols = tiles
   n, h, w, _ = frames.shape
   pad = rows * cols - n
   if pad:
     frames = jnp.concatenate([frames, jnp.zeros((pad, h, w, 3), frames.dtype)])
   grid = frames.reshape(rows, cols, h, w, 3).transpose(0, 2, 1, 3, 4)
-  return to_uint8(grid.reshape(rows * h, cols * w, 3))
+  return grid.reshape(rows * h, cols * w, 3)
 
 
 # Runs ------------------------------------------------------------------------------

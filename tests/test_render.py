@@ -185,6 +185,23 @@ def test_skipping_dry_tiles_leaves_the_frame_as_if_every_pixel_were_shaded(
     np.testing.assert_array_equal(tiled[20, 40], expected[20, 40])
 
 
+@pytest.mark.parametrize("options", [{}, dict(blur=1.5, scale=2)])
+def test_render_uint8_is_the_rounded_frame(options):
+  """render_uint8 (what ``dropsim run`` writes) is to_uint8(render(...)), byte for
+  byte, dry pixels and shaded tiles alike, a background beyond [0, 1] too."""
+  s = options.get("scale", 1)
+  h = hemisphere(CONFIG, 20.0, 18.0, 5.0)
+  bg = 3.0 * jnp.asarray(R.builtin_background("checker", CONFIG.height * s,
+                                              CONFIG.width * s)) - 1.0
+  frame = np.asarray(draw(CONFIG, h, bg, **options))
+  got = np.asarray(jax.jit(functools.partial(R.render_uint8, CONFIG, **options))(h, bg))
+  assert frame.min() == 0.0 and frame.max() == 1.0  # render clips, the dry pixels too
+  assert got.dtype == np.uint8
+  np.testing.assert_array_equal(got, np.round(np.clip(frame, 0, 1) * 255).astype(np.uint8))
+  if "blur" not in options:
+    assert {0, 255} <= set(np.unique(got))  # the clipped background
+
+
 def test_drops_bend_the_background_like_lenses():
   """Under a drop the view is taken from far away (refraction), inverted."""
   h = hemisphere(CONFIG, 24, 20, 6)
