@@ -592,6 +592,9 @@ def _shade_full(opts: RenderOptions, height: Array, background: Array, defocused
 
 #: Tiles of the shader's work list per pass of its loop (``_shade_tiles``).
 TILES_PER_PASS = 256
+#: Frames of fewer pixels are shaded whole: the loop adds 0.7-1.2 s to a compile,
+#: and a small frame costs little either way.
+DRY_TILES_MIN_PIXELS = 128 * 128
 
 
 def _tile_side(n: int) -> int | None:
@@ -720,7 +723,8 @@ def _shade(opts: RenderOptions, height: Array, background: Array, defocused: Arr
     height = jax.image.resize(jnp.maximum(height, 0.0), (rows, cols), method="cubic")
   # both paths draw heights below 0 as 0 (jnp.maximum(height, 0))
   rows, cols = height.shape
-  if xla_cpu.ACTIVE.dry_tiles and _tile_side(rows) and _tile_side(cols):
+  if (xla_cpu.ACTIVE.dry_tiles and rows * cols >= DRY_TILES_MIN_PIXELS and _tile_side(rows)
+      and _tile_side(cols)):
     if uint8:
       return _shade_tiles(opts, height, background, defocused, shading, to_uint8)
     return _shade_skipping_dry(opts, height, background, defocused, shading)

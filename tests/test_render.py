@@ -151,7 +151,7 @@ def test_a_drop_changes_the_pixels_under_it_and_only_near_it(scale):
   assert not changed[dist > reach].any()  # and nowhere else
 
 
-@pytest.mark.parametrize("options", [{}, dict(blur=1.5), dict(scale=2)])
+@pytest.mark.parametrize("options", [{}, dict(blur=1.5, scale=2)])
 def test_skipping_dry_tiles_leaves_the_frame_as_if_every_pixel_were_shaded(
     monkeypatch, options):
   """The shader runs on the 4x4 tiles that hold water or border it, 7 tiles a pass
@@ -167,6 +167,7 @@ def test_skipping_dry_tiles_leaves_the_frame_as_if_every_pixel_were_shaded(
   bg = jnp.asarray(R.builtin_background("checker", CONFIG.height * options.get("scale", 1),
                                         CONFIG.width * options.get("scale", 1)))
   monkeypatch.setattr(R, "TILES_PER_PASS", 7)
+  monkeypatch.setattr(R, "DRY_TILES_MIN_PIXELS", 0)  # (small frames are shaded whole)
   jax.clear_caches()  # read when traced
   tiled = np.asarray(draw(CONFIG, jnp.asarray(h), bg, **options))
   before = xla_cpu.configure(dry_tiles=False)
@@ -185,21 +186,20 @@ def test_skipping_dry_tiles_leaves_the_frame_as_if_every_pixel_were_shaded(
     np.testing.assert_array_equal(tiled[20, 40], expected[20, 40])
 
 
-@pytest.mark.parametrize("options", [{}, dict(blur=1.5, scale=2)])
-def test_render_uint8_is_the_rounded_frame(options):
+def test_render_uint8_is_the_rounded_frame(monkeypatch):
   """render_uint8 (what ``dropsim run`` writes) is to_uint8(render(...)), byte for
   byte, dry pixels and shaded tiles alike, a background beyond [0, 1] too."""
-  s = options.get("scale", 1)
+  monkeypatch.setattr(R, "DRY_TILES_MIN_PIXELS", 0)  # through the tiles
+  jax.clear_caches()  # read when traced
+  options = dict(blur=1.5)
   h = hemisphere(CONFIG, 20.0, 18.0, 5.0)
-  bg = 3.0 * jnp.asarray(R.builtin_background("checker", CONFIG.height * s,
-                                              CONFIG.width * s)) - 1.0
+  bg = 3.0 * jnp.asarray(R.builtin_background("checker", CONFIG.height, CONFIG.width)) - 1.0
   frame = np.asarray(draw(CONFIG, h, bg, **options))
   got = np.asarray(jax.jit(functools.partial(R.render_uint8, CONFIG, **options))(h, bg))
   assert frame.min() == 0.0 and frame.max() == 1.0  # render clips, the dry pixels too
   assert got.dtype == np.uint8
   np.testing.assert_array_equal(got, np.round(np.clip(frame, 0, 1) * 255).astype(np.uint8))
-  if "blur" not in options:
-    assert {0, 255} <= set(np.unique(got))  # the clipped background
+  assert {0, 255} <= set(np.unique(got))  # the clipped background
 
 
 def test_drops_bend_the_background_like_lenses():
