@@ -4,6 +4,7 @@ under a user's jit, vmap and grad (test_simulation, test_gradients)."""
 
 import os
 import statistics
+import sys
 import time
 
 import jax
@@ -142,6 +143,7 @@ def test_other_entry_points_compile_once_when_called_eagerly():
       lambda i: dropsim.init(CONFIG, PARAMS, jax.random.key(i)),
       lambda i: dropsim.add_drops(CONFIG, state, [[10.0 + i, 20.0]], [1e-5]),
       lambda i: dropsim.render(CONFIG, height * (1 + i)),
+      lambda i: sys.modules["dropsim.render"].render_uint8(CONFIG, height * (1 + i)),
       lambda i: dropsim.normal_map(CONFIG, height * (1 + i)),
       lambda i: dropsim.live_count(state),
       lambda i: dropsim.init_ensemble(CONFIG, PARAMS, keys),
