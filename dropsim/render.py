@@ -37,6 +37,13 @@ table's normal-only part is made in NumPy once per (options, envmap shape); a
 table then costs one envmap lookup per texel, so it can be made in each call or,
 as ``dropsim run`` does, once and passed (``render(..., shading=...)``).
 
+Dry tiles: where the pane is dry and flat (a pixel and its four neighbours at
+height 0) the frame is the background, exactly. A frame starts as that, and the
+shader runs only on the 4x4 tiles that hold water or border it (a rain frame:
+~10 % wet pixels, ~23 % of the tiles), in a loop over the listed tiles
+(``_shade_tiles``; ``xla_cpu`` switch ``dry_tiles``). :func:`render_uint8` writes
+the same frame as uint8 directly, as ``dropsim run`` does.
+
 Everything is pure JAX: ``render`` is jittable (options are static Python values:
 bind them with ``functools.partial``), vmappable over states, and differentiable
 with respect to the height map, the background and the environment map (masks and

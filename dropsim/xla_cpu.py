@@ -76,6 +76,17 @@ so a GPU run can measure without them:
   of op time at 500^2). 500^2 step in-process, under load 6: 2.54 -> 2.48 ms
   median, q25 2.44 -> 2.37 (``benchmarks/README.md``, "Fifth round"). Exact (the
   cells of ``stages.smoothing.boundary_cells``). Off: ``sum3``.
+``dry_tiles``
+  A rain frame is ~90 % dry, flat glass, whose pixels are the (defocused)
+  background exactly; XLA:CPU emits the shader's gathers one element at a time
+  (~24 scalar reads a pixel), so shading them cost most of the frame.
+  ``dropsim.render`` starts the frame as the background and shades only the 4x4
+  tiles that hold water or border it, listed by prefix sums over the tiles, in a
+  loop of 256 tiles a pass (``render._shade_tiles``): the 500^2 rain frame
+  6.4-6.6 -> 3.4-3.6 ms in-process (``benchmarks/README.md`` "Render"). The same
+  frame to float32 rounding (uint8 frames identical); derivatives are the whole
+  frame's. Frames under 128x128 pixels are shaded whole either way. Off: every
+  pixel shaded.
 
 Switches: the environment variable ``DROPSIM_XLA_CPU_WORKAROUNDS=0`` (read at
 import) turns them all off; :func:`configure` sets them one by one in a running
