@@ -186,6 +186,27 @@ def test_skipping_dry_tiles_leaves_the_frame_as_if_every_pixel_were_shaded(
     np.testing.assert_array_equal(tiled[20, 40], expected[20, 40])
 
 
+def test_derivatives_through_skipped_dry_tiles_are_the_whole_frames(monkeypatch):
+  """A dry pixel's colour has a slope in its height (wet = 1 - exp(-H / wet_height)
+  starts at 1 / wet_height), so the derivative is the one of every pixel shaded,
+  in the skipped tiles too, not 0 there."""
+  h = hemisphere(CONFIG, 30.0, 12.0, 5.0).at[7, 8].set(0.5)
+  bg = jnp.asarray(R.builtin_background("checker", CONFIG.height, CONFIG.width))
+  w = jax.random.uniform(jax.random.key(0), (CONFIG.height, CONFIG.width, 3))
+  grad = lambda: np.asarray(jax.jit(jax.grad(
+      lambda h: jnp.sum(w * dropsim.render(CONFIG, h, bg))))(h))
+  monkeypatch.setattr(R, "DRY_TILES_MIN_PIXELS", 0)  # through the tiles
+  jax.clear_caches()  # read when traced
+  tiled = grad()
+  before = xla_cpu.configure(dry_tiles=False)
+  try:
+    full = grad()
+  finally:
+    xla_cpu.configure(**dataclasses.asdict(before))
+  np.testing.assert_allclose(tiled, full, rtol=1e-6, atol=1e-6)
+  assert abs(tiled[30, 40]) > 1e-3  # a pixel of a dry, flat tile
+
+
 def test_render_uint8_is_the_rounded_frame(monkeypatch):
   """render_uint8 (what ``dropsim run`` writes) is to_uint8(render(...)), byte for
   byte, dry pixels and shaded tiles alike, a background beyond [0, 1] too."""
