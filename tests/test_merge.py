@@ -188,6 +188,27 @@ def test_a_full_pane_merges_only_the_drops_that_touch():
   np.testing.assert_allclose(np.asarray(out.particles.mass)[[9, 31]], 2 * M, rtol=1e-6)
 
 
+@pytest.mark.parametrize("chunk", [None, 3])
+def test_busy_windows_beyond_one_pass_all_merge(monkeypatch, chunk):
+  """16 touching pairs (32 busy windows): with 3 busy windows per pass of the
+  contact loop (11 passes) every pair merges as in one pass, into its lower
+  member (the odd slots, a row lower) with both masses."""
+  from dropsim.stages import merge as merge_stage
+  if chunk is not None:
+    monkeypatch.setattr(merge_stage, "BUSY_CHUNK_SMALL", chunk)
+    monkeypatch.setattr(merge_stage, "BUSY_CHUNK_BIG", chunk)
+  pos = []
+  for j in range(16):
+    x0, y0 = 3.0 + 11.0 * (j % 4), 4.0 + 11.0 * (j // 4)
+    pos += [[x0, y0], [x0 + 3.0, y0 + 1.0]]  # adjacent, as slots 8 and 9 above
+  state = scene(pos, [M] * 32)
+  # a fresh trace, so that the chunk set above is the one compiled
+  out = jax.jit(lambda s: merge_drops(CONFIG, PARAMS, s))(state)
+  live = np.nonzero(np.asarray(out.particles.alive))[0]
+  assert int(out.stats.merges) == 16 and list(live) == list(range(1, 32, 2))
+  np.testing.assert_allclose(np.asarray(out.particles.mass)[live], 2 * M, rtol=1e-6)
+
+
 def test_small_drop_hidden_under_a_big_one_merges():
   state = scene([[20.0, 20.0], [20.5, 20.5]], [20 * M, M * 0.05])
   assert not np.any(np.asarray(state.ids) == 1)  # owns no cell of the ID map

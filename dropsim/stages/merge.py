@@ -118,8 +118,10 @@ def _window_contacts(config: SimConfig, grid: jax.Array, slots: jax.Array,
   def body(carry):
     start, contacts, overflow = carry
     # Columns of the busy particles ranked start .. start + k - 1 (m: none).
-    slot_of = jnp.full((k,), m, jnp.int32).at[jnp.where(busy, rank - start, k)].set(
-        jnp.arange(m, dtype=jnp.int32), mode="drop")
+    # (Ranks below ``start``, done in earlier passes, must not index from the end.)
+    slot_of = jnp.full((k,), m, jnp.int32).at[
+        jnp.where(busy & (rank >= start), rank - start, k)].set(
+            jnp.arange(m, dtype=jnp.int32), mode="drop")
     col = jnp.minimum(slot_of, m - 1)
     # (rim, rim, k): particles on the minor axis, so the shifts and the reductions
     # vectorise over particles.
