@@ -47,6 +47,12 @@ def map_count() -> int:
     return sum(1 for _ in f)
 
 
+def scaled(factor):
+  """An observer closing over ``factor``: each call makes a new function object of
+  the same code (as a lambda written in a notebook's loop does)."""
+  return lambda s: s.step * factor
+
+
 def timed(fn, *args):
   t = time.perf_counter()
   out = jax.block_until_ready(fn(*args))
@@ -63,9 +69,10 @@ def test_eager_rollouts_and_steps_compile_once_and_run_at_jitted_speed():
   with CountCompiles() as compiles:
     s = state
     for i in range(30):
-      # A new lambda object every call, as a loop in a notebook makes them.
+      # A new function object every call, as a loop in a notebook makes them (a
+      # closure: test_observers_compare_by_what_they_compute reuses this program).
       (s, obs), dt = timed(lambda: dropsim.rollout(CONFIG, PARAMS, s, 1,
-                                                  observe=lambda st: st.step))
+                                                  observe=scaled(1)))
       rollout_s.append(dt)
       assert np.asarray(obs).tolist() == [i + 1]
       if i == 2:
@@ -90,7 +97,7 @@ def test_eager_rollouts_and_steps_compile_once_and_run_at_jitted_speed():
     times["step"].append(timed(dropsim.step, CONFIG, PARAMS, s)[1])
     times["ref_rollout"].append(timed(user_rollout, PARAMS, s)[1])
     times["rollout"].append(timed(lambda: dropsim.rollout(CONFIG, PARAMS, s, 1,
-                                                        observe=lambda st: st.step))[1])
+                                                        observe=scaled(1)))[1])
   ref_step, ref_rollout, eager_step, eager_rollout = (
       statistics.median(times[k]) for k in ("ref_step", "ref_rollout", "step", "rollout"))
   print(f"eager step {eager_step * 1e3:.2f} ms (jitted {ref_step * 1e3:.2f} ms), eager "
@@ -111,8 +118,6 @@ def test_observers_compare_by_what_they_compute():
   assert again[0] == again[1] == again[2] and len({hash(f) for f in again}) == 1
   assert S(dropsim.live_count) == S(dropsim.live_count)
 
-  def scaled(factor):
-    return lambda s: s.step * factor
   assert S(scaled(2)) == S(scaled(2)) and S(scaled(2)) != S(scaled(3))
   assert S(scaled(1)) != S(scaled(1.0)) != S(scaled(True))  # compared with their types
   assert S(lambda s, k=1: s.step * k) != S(lambda s, k=2: s.step * k)
@@ -125,9 +130,11 @@ def test_observers_compare_by_what_they_compute():
     inner = lambda s: s.step + n
     return lambda s: inner(s) * 2
   assert S(nested(1)) == S(nested(1)) and S(nested(1)) != S(nested(2))
-  # End to end: two closures over different values, each its own observations.
+  # End to end: two closures over different values, each its own observations
+  # (scaled(1) is the first test's observer: its program is compiled already when the
+  # file runs in order, one compile fewer; run alone, the test compiles both).
   state = dropsim.init(CONFIG, PARAMS, jax.random.key(1))
-  assert np.asarray(dropsim.rollout(CONFIG, PARAMS, state, 1, scaled(5))[1]).tolist() == [5]
+  assert np.asarray(dropsim.rollout(CONFIG, PARAMS, state, 1, scaled(1))[1]).tolist() == [1]
   assert np.asarray(dropsim.rollout(CONFIG, PARAMS, state, 1, scaled(7))[1]).tolist() == [7]
 
 
