@@ -54,17 +54,21 @@ def test_same_key_same_run_bit_for_bit_and_different_keys_differ():
 
 
 def test_chunked_rollout_equals_straight_rollout():
+  """rollout(100) then rollout(100) is 200 single steps, and rollout(100) the first
+  100 of them, bit for bit: each equals the steps it stands for, however it is cut
+  (a rollout drawing its random numbers from its own loop counter, not
+  ``state.step``, would repeat the first chunk's rain in the second). One compiled
+  length only (100, as in the tests around it), and the step."""
   s0 = dropsim.add_drops(CONFIG, dry_state(CONFIG, RAIN, seed=3), [[20.0, 4.0]], [1e-3])
-  # Two compiled lengths only: 100 straight (as in the tests around it), and 50 + 50.
   straight = rollout(CONFIG, RAIN, s0, 100, None)[0]
-  part = rollout(CONFIG, RAIN, s0, 50, None)[0]
-  chunked = rollout(CONFIG, RAIN, part, 50, None)[0]
-  chex.assert_trees_all_equal(straight, chunked)
-  stepped = rollout(CONFIG, RAIN, s0, 50, None)[0]
+  chunked = rollout(CONFIG, RAIN, straight, 100, None)[0]
   step = jax.jit(dropsim.step, static_argnums=0)
-  for _ in range(50):
+  stepped = s0
+  for i in range(200):
     stepped = step(CONFIG, RAIN, stepped)
-  chex.assert_trees_all_equal(straight, stepped)
+    if i == 99:
+      chex.assert_trees_all_equal(straight, stepped)
+  chex.assert_trees_all_equal(chunked, stepped)
 
 
 def test_step_traces_once_per_config():
