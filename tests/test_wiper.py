@@ -61,12 +61,16 @@ def test_the_blade_clears_the_cells_it_covers_and_pushes_drops_to_its_edge():
 
 
 def test_drops_pushed_off_the_pane_are_booked_as_wiped():
-  config = dropsim.SimConfig(height=32, width=32, capacity=8, wiper=True)
-  p = dropsim.Params(spawn_rate=0.0, m_static=1.0, wiper_x=0.0, wiper_y=31.0,
+  """A blade about a pivot on the left edge, one row above the bottom, turning from
+  straight up to straight down: the drop it catches 15 cells out is carried round
+  and off the pane below. (The pane, capacity and length of the test above: one
+  compiled rollout for both.)"""
+  config = dropsim.SimConfig(height=64, width=64, capacity=32, wiper=True)
+  p = dropsim.Params(spawn_rate=0.0, m_static=1.0, wiper_x=0.0, wiper_y=63.0,
                      wiper_length=40.0, wiper_period=2.0, wiper_angle_min=0.0,
                      wiper_angle_max=math.pi)
   s = dropsim.init(config, p, jax.random.key(0))
-  s = dropsim.add_drops(config, s, [[10.0, 20.0]], [2e-5])
+  s = dropsim.add_drops(config, s, [[10.0, 52.0]], [2e-5])
   s, _ = dropsim.rollout(config, p, s, 200)
   assert int(dropsim.live_count(s)) == 0
   assert float(s.ledger.wiped) == pytest.approx(2e-5, rel=1e-6)
