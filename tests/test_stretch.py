@@ -197,8 +197,10 @@ def test_stretched_drops_get_the_room_they_need(params, big_windows, spilled):
 @pytest.mark.parametrize("delta", [(3.0, 2.6), (-2.9, 2.9), (2.99, -0.2)])
 def test_a_stretched_trail_still_has_no_gaps(delta, params):
   """A stretch narrows the cap across the motion; the trail head is widened so that
-  every cell the segment passes through still gets water (§5.4)."""
-  config = dropsim.SimConfig(height=40, width=40, capacity=8, stretch=True)
+  every cell the segment passes through still gets water (§5.4). (STRETCH: the
+  pane of the tests above, whose stamping program is compiled already; its
+  max_radius of 12 cells does not bound a drop of 1e-8 kg.)"""
+  config = dropsim.SimConfig(**STRETCH)
   start = np.array([20.3, 15.6])
   end = start + np.array(delta)
   state = dropsim.add_drops(config, dry_state(config, params), [end], [1e-8])
