@@ -191,12 +191,13 @@ def test_drops_are_spherical_caps_of_their_volume(params, degrees):
 
 
 def test_max_rule_keeps_higher_existing_water(params):
-  config = dropsim.SimConfig(height=32, width=32, capacity=8)
-  state = dropsim.add_drops(config, dry_state(config, params), [[16.0, 16.0]], [3e-5])
-  state = state.replace(height=jnp.full((32, 32), 10.0, jnp.float32))
+  # The pane of test_fast_particle_trail_has_no_gaps: one stamping program for both.
+  config = dropsim.SimConfig(height=40, width=40, capacity=8)
+  state = dropsim.add_drops(config, dry_state(config, params), [[20.0, 20.0]], [3e-5])
+  state = state.replace(height=jnp.full((40, 40), 10.0, jnp.float32))
   out = stamp_jit(config, params, state)
   assert np.all(np.asarray(out.height) == 10.0)
-  assert np.asarray(out.ids)[16, 16] == 0  # the ID map still records the drop
+  assert np.asarray(out.ids)[20, 20] == 0  # the ID map still records the drop
 
 
 @pytest.mark.parametrize("delta", [(3.0, 2.6), (-2.9, 2.9), (0.4, 3.0), (2.99, -0.2)])
