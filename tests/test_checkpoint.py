@@ -20,10 +20,16 @@ CONFIG = dropsim.SimConfig(height=32, width=32, capacity=32)
 PARAMS = dropsim.Params(spawn_rate=300.0)
 
 
+# Every run here is advanced in rollouts of CHUNK steps: one compiled rollout for the
+# file, whatever the step counts (chunks equal one straight rollout bit for bit,
+# tests/test_simulation.py::test_chunked_rollout_equals_straight_rollout).
+CHUNK = 10
+
+
 def rainy_state(steps=30, seed=0):
   state = dropsim.init(CONFIG, PARAMS, jax.random.key(seed))
   state = dropsim.add_drops(CONFIG, state, [[16.0, 3.0]], [2e-4])
-  return advance(CONFIG, PARAMS, state, steps)
+  return advance(CONFIG, PARAMS, state, steps, chunk=CHUNK)
 
 
 def test_save_load_round_trip_is_exact(tmp_path):
@@ -46,7 +52,8 @@ def test_resumed_run_equals_straight_run_bit_for_bit(tmp_path):
   straight = rainy_state(steps=50)
   part = rainy_state(steps=20)
   dropsim.save(tmp_path / "part.npz", part, CONFIG, PARAMS)
-  resumed = advance(CONFIG, PARAMS, dropsim.load(tmp_path / "part.npz", CONFIG, PARAMS), 30)
+  resumed = advance(CONFIG, PARAMS, dropsim.load(tmp_path / "part.npz", CONFIG, PARAMS), 30,
+                    chunk=CHUNK)
   chex.assert_trees_all_equal(resumed, straight)
 
 
@@ -182,8 +189,8 @@ def test_a_version_3_checkpoint_resumes_exactly(tmp_path):
              **dict(leaves))
   resumed = dropsim.load(v3, CONFIG, PARAMS)
   chex.assert_trees_all_equal(resumed.particles, state.particles)
-  chex.assert_trees_all_equal(advance(CONFIG, PARAMS, resumed, 5),
-                              advance(CONFIG, PARAMS, state, 5))
+  chex.assert_trees_all_equal(advance(CONFIG, PARAMS, resumed, CHUNK, chunk=CHUNK),
+                              advance(CONFIG, PARAMS, state, CHUNK, chunk=CHUNK))
 
 
 def test_a_save_killed_midway_leaves_the_previous_checkpoint(tmp_path, monkeypatch):
