@@ -16,13 +16,14 @@ jax.config.update("jax_numpy_dtype_promotion", "strict")
 # --durations run on 2 cores (only the order matters; files not listed go last).
 FILE_SECONDS = {
     "test_realism.py": 340, "test_beyond.py": 220, "test_config.py": 220,
-    "test_notebooks.py": 210, "test_gradients.py": 200, "test_simulation.py": 170,
-    "test_stretch.py": 170, "test_heightmap.py": 165, "test_eager.py": 155,
-    "test_stages.py": 140, "test_augment.py": 125, "test_cli.py": 115,
-    "test_sweep.py": 110, "test_xla_cpu.py": 105, "test_wiper.py": 105,
-    "test_ensemble.py": 90, "test_dataset.py": 85, "test_merge.py": 80,
+    "test_notebooks.py": 210, "test_gradients.py": 200, "test_stretch.py": 165,
+    "test_heightmap.py": 160, "test_stages.py": 140, "test_eager.py": 140,
+    "test_simulation.py": 140, "test_augment.py": 125, "test_cli.py": 115,
+    "test_sweep.py": 110, "test_xla_cpu.py": 105, "test_ensemble.py": 90,
+    "test_dataset.py": 85, "test_wiper.py": 85, "test_merge.py": 80,
     "test_render.py": 75, "test_wrap.py": 70, "test_fuzz.py": 70,
-    "test_checkpoint.py": 60, "test_session.py": 50, "test_install.py": 40,
+    "test_session.py": 50, "test_install.py": 40, "test_checkpoint.py": 35,
+    "test_readme.py": 30, "test_texture.py": 25,
 }
 
 
