@@ -68,7 +68,10 @@ def _contacts_of(config: SimConfig, owner: jax.Array, slots: jax.Array):
   for _ in range(config.max_contacts - 2):
     last = jnp.min(jnp.where(cand > last, cand, n), axis=0)
     found.append(jnp.where(last < hi, last, n))
-  overflow = jnp.any((cand > last) & (cand < hi), axis=0)
+  # A contact between the last one kept and the largest is one too many: the
+  # smallest above the last, below hi. (As a min, like the reductions above: an
+  # any() over a bool mask cost a pass of its own, the step 2.50 -> 2.44 ms.)
+  overflow = jnp.min(jnp.where(cand > last, cand, n), axis=0) < hi
   return jnp.stack(found, axis=1), overflow
 
 
