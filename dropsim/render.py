@@ -599,6 +599,8 @@ def _shade_full(opts: RenderOptions, height: Array, background: Array, defocused
 
 #: Tiles of the shader's work list per pass of its loop (``_shade_tiles``).
 TILES_PER_PASS = 256
+#: ... and while at least this many are left, passes of this many.
+TILES_PER_BIG_PASS = 2048
 #: Frames of fewer pixels are shaded whole: the loop adds 0.7-1.2 s to a compile,
 #: and a small frame costs little either way.
 DRY_TILES_MIN_PIXELS = 128 * 128
@@ -618,8 +620,9 @@ def _shade_tiles(opts: RenderOptions, height: Array, background: Array, defocuse
   is (0, 0, 1), so its refraction reads its own pixel with weights 0 and wet = 0,
   and its colour is the (defocused) background's, exactly. The frame starts as
   that; the tiles (``_tile_side`` per axis) with a pixel that is not so are listed
-  (a prefix sum over the tiles, not the pixels), and a loop shades
-  ``TILES_PER_PASS`` of them per pass (their heights gathered with a 1-pixel
+  (a prefix sum over the tiles, not the pixels), and two loops shade them,
+  ``TILES_PER_BIG_PASS`` per pass while that many are left, then
+  ``TILES_PER_PASS`` per pass (their heights gathered with a 1-pixel
   ring, edge pixels repeated as ``_gradients`` does) and writes them into the
   frame. A rain frame has ~10 % wet pixels; at 4x4 ~25 % of the tiles.
   ``output`` maps colours in [0, 1] to the frame's pixels (``to_uint8``: a uint8
@@ -636,15 +639,14 @@ def _shade_tiles(opts: RenderOptions, height: Array, background: Array, defocuse
     ring = _ring_max(height, ty, tx)  # (nty, ntx)
     busy = ~(jnp.maximum(ring, 0.0) == 0)  # heights below 0 are drawn as 0
     count = jnp.sum(busy, dtype=jnp.int32)
-    passes = (count + per_pass - 1) // per_pass
     todo = _listed(busy, n_tiles + per_pass)  # then n_tiles: none
   frame0 = output(jnp.clip(dry_colour, 0.0, 1.0))
   flat_height = height.reshape(-1)
   ring_y = jnp.arange(-1, ty + 1, dtype=jnp.int32)[None, :, None]
   ring_x = jnp.arange(-1, tx + 1, dtype=jnp.int32)[None, None, :]
 
-  def one_pass(k, frame):
-    tile = jax.lax.dynamic_slice(todo, (k * per_pass,), (per_pass,))
+  def one_pass(start, per_pass, k, frame):
+    tile = jax.lax.dynamic_slice(todo, (start + k * per_pass,), (per_pass,))
     none = tile >= n_tiles
     tile = jnp.minimum(tile, n_tiles - 1)
     r0, c0 = (tile // ntx) * ty, (tile % ntx) * tx  # (per_pass,)
@@ -672,7 +674,21 @@ def _shade_tiles(opts: RenderOptions, height: Array, background: Array, defocuse
         indices_are_sorted=True, unique_indices=True,
         mode=jax.lax.GatherScatterMode.FILL_OR_DROP)
 
-  return jax.lax.fori_loop(0, passes, one_pass, frame0)
+  # Passes of TILES_PER_BIG_PASS tiles while that many are left, then of
+  # TILES_PER_PASS: fewer passes (each of a pass's ~14 kernels is split over the
+  # threads, which meet at its end) for at most TILES_PER_PASS - 1 tiles shaded
+  # in vain. The 500^2 rain frame (3574 tiles: 1 + 6 passes instead of 14):
+  # 2.39 -> 2.09 ms, uint8 2.79 -> 2.47 (benchmarks/README.md, "Render, third
+  # round"); one pass of 4096 tiles was as fast here, but shades 4096 tiles for
+  # a single wet one.
+  big = min(TILES_PER_BIG_PASS, n_tiles)
+  frame, start = frame0, jnp.int32(0)
+  if big > per_pass:
+    big_passes = count // big
+    frame = jax.lax.fori_loop(0, big_passes, functools.partial(one_pass, start, big), frame)
+    start = big_passes * big
+  passes = (count - start + per_pass - 1) // per_pass
+  return jax.lax.fori_loop(0, passes, functools.partial(one_pass, start, per_pass), frame)
 
 
 def _ring_max(x: Array, ty: int, tx: int) -> Array:

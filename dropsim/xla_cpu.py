@@ -82,8 +82,10 @@ so a GPU run can measure without them:
   (~24 scalar reads a pixel), so shading them cost most of the frame.
   ``dropsim.render`` starts the frame as the background and shades only the 4x4
   tiles that hold water or border it, listed by prefix sums over the tiles, in a
-  loop of 256 tiles a pass (``render._shade_tiles``): the 500^2 rain frame
-  6.4-6.6 -> 3.4-3.6 ms in-process (``benchmarks/README.md`` "Render"). The same
+  loop of 2048 tiles a pass while that many are left, then 256
+  (``render._shade_tiles``): the 500^2 rain frame 6.4-6.6 -> 3.4-3.6 ms
+  in-process, then ~10 % less with the 2048-tile passes (``benchmarks/README.md``
+  "Render", second and third rounds). The same
   frame to float32 rounding (uint8 frames identical); derivatives are the whole
   frame's. Frames under 128x128 pixels are shaded whole either way. Off: every
   pixel shaded.

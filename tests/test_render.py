@@ -151,12 +151,14 @@ def test_a_drop_changes_the_pixels_under_it_and_only_near_it(scale):
   assert not changed[dist > reach].any()  # and nowhere else
 
 
-@pytest.mark.parametrize("options", [{}, dict(blur=1.5, scale=2)])
+@pytest.mark.parametrize("options, big_pass", [({}, None), (dict(blur=1.5, scale=2), None),
+                                               ({}, 16)])
 def test_skipping_dry_tiles_leaves_the_frame_as_if_every_pixel_were_shaded(
-    monkeypatch, options):
+    monkeypatch, options, big_pass):
   """The shader runs on the 4x4 tiles that hold water or border it, 7 tiles a pass
-  here (several passes, the last one part full); the other pixels are the
-  background. The frame is the one of shading every pixel (xla_cpu: dry_tiles)."""
+  here (several passes, the last one part full; with ``big_pass``, passes of 16
+  tiles first, then of 7 for the rest); the other pixels are the background. The
+  frame is the one of shading every pixel (xla_cpu: dry_tiles)."""
   h = np.array(hemisphere(CONFIG, 30.0, 12.0, 5.0))
   h[7, 8] = 0.5  # a lone wet pixel on a tile's corner: its neighbours in 3 other tiles
   h[0, 47] = 0.3  # the pane's corner and edge
@@ -167,6 +169,8 @@ def test_skipping_dry_tiles_leaves_the_frame_as_if_every_pixel_were_shaded(
   bg = jnp.asarray(R.builtin_background("checker", CONFIG.height * options.get("scale", 1),
                                         CONFIG.width * options.get("scale", 1)))
   monkeypatch.setattr(R, "TILES_PER_PASS", 7)
+  if big_pass:
+    monkeypatch.setattr(R, "TILES_PER_BIG_PASS", big_pass)
   monkeypatch.setattr(R, "DRY_TILES_MIN_PIXELS", 0)  # (small frames are shaded whole)
   jax.clear_caches()  # read when traced
   tiled = np.asarray(draw(CONFIG, jnp.asarray(h), bg, **options))
