@@ -311,10 +311,13 @@ def render(config: SimConfig, state, background=None, envmap=None, *, defocused=
 
 def render_uint8(config: SimConfig, state, background=None, envmap=None, *, defocused=None,
                  shading=None, **options: Any) -> Array:
-  """``to_uint8(render(...))``, the same bytes, without a float32 frame in between:
-  the dry pane's pixels and the shaded tiles are written as uint8 directly (what
-  ``dropsim run`` writes per frame). Same arguments as :func:`render`; (rows, cols,
-  3) uint8. Not differentiable (integers)."""
+  """``to_uint8(render(...))`` without a float32 frame in between: the dry pane's
+  pixels and the shaded tiles are written as uint8 directly (what ``dropsim run``
+  writes per frame). Same arguments as :func:`render`; (rows, cols, 3) uint8. Not
+  differentiable (integers). The same bytes up to float32 rounding: XLA fuses the
+  two programs differently, so a colour within an ulp of a rounding boundary can
+  land one level apart (1 pixel of the 500x500 rain frame of
+  ``benchmarks/render.py``)."""
   return _render(config, *_arguments(config, state, background, envmap, defocused, shading,
                                      options), uint8=True)
 
