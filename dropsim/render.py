@@ -298,7 +298,9 @@ def render(config: SimConfig, state, background=None, envmap=None, *, defocused=
 
   Returns:
     The frame, (height * scale, width * scale, 3) float32 in [0, 1]. Where the
-    height map is 0 the frame is the background (blurred by ``blur``) exactly.
+    height map is 0 at a pixel and its four neighbours (dry, flat glass) the frame
+    is the background (blurred by ``blur``) exactly; a dry pixel next to water is
+    refracted by the slope there.
 
   Jitted where it is defined (config and options static): eager calls reuse one
   executable per (config, options, image shapes). Composes with ``jit`` and
