@@ -51,8 +51,7 @@ so a GPU run can measure without them:
   neighbours in float32 as the interior sums and the two edge rows (columns) put
   together with a ``concatenate``: the 500^2 step 1.31 -> 1.24 ms (in-process
   interleaved A/B, ``benchmarks/README.md``, "Fourth round"). Exact. Off: the
-  same sums as slices of ``jnp.pad``. Since ``padded_erosion`` it serves the
-  panes that wrap, and the others with that switch off.
+  same sums as slices of ``jnp.pad``.
 
 ``dynamic_pad``
   Smoothing's drained, signed map (§5.2) was padded with ``jnp.pad``. XLA fused
@@ -68,14 +67,6 @@ so a GPU run can measure without them:
   ``dropsim.periodic.pad1`` pads with zeros this way wherever no axis wraps, so
   the paper's unpinned average (``smoothing.box_average``) is written the same.
   Exact. Off: ``jnp.pad``.
-``padded_erosion``
-  Erosion (§5.2) on a pane that does not wrap reads the smoothed map written
-  once into a zero grid (:func:`zero_pad1`: beyond the pane is dry), and tests
-  and erodes every cell in one pass of 4 compares of slices. With ``sum3`` the
-  dry counts took 3 passes and a ``concatenate`` that XLA did not fuse (0.12 ms
-  of op time at 500^2). 500^2 step in-process, under load 6: 2.54 -> 2.48 ms
-  median, q25 2.44 -> 2.37 (``benchmarks/README.md``, "Fifth round"). Exact (the
-  cells of ``stages.smoothing.boundary_cells``). Off: ``sum3``.
 ``dry_tiles``
   A rain frame is ~90 % dry, flat glass, whose pixels are the (defocused)
   background exactly; XLA:CPU emits the shader's gathers one element at a time
@@ -115,7 +106,6 @@ class Workarounds:
   blocked_prefix_sums: bool = True
   unpadded_stencils: bool = True
   dynamic_pad: bool = True
-  padded_erosion: bool = True
   dry_tiles: bool = True
 
 
@@ -124,7 +114,7 @@ def _from_environment() -> Workarounds:
   if value not in ("0", "1", "false", "true", "off", "on"):
     raise ValueError(f"DROPSIM_XLA_CPU_WORKAROUNDS={value!r}: use 1 (on) or 0 (off)")
   on = value in ("1", "true", "on")
-  return Workarounds(on, on, on, on, on, on, on, on, on)
+  return Workarounds(on, on, on, on, on, on, on, on)
 
 
 ACTIVE = _from_environment()
@@ -133,7 +123,7 @@ ACTIVE = _from_environment()
 def configure(**flags: bool) -> Workarounds:
   """Sets workarounds by name (``unrolled_threefry``, ``computed_once``,
   ``one_trip_loops``, ``own_kernel``, ``blocked_prefix_sums``,
-  ``unpadded_stencils``, ``dynamic_pad``, ``padded_erosion``, ``dry_tiles``) and
+  ``unpadded_stencils``, ``dynamic_pad``, ``dry_tiles``) and
   clears jax's caches so that the next calls retrace.
   Returns the settings before the change (pass them back to restore)."""
   names = {f.name for f in dataclasses.fields(Workarounds)}

@@ -55,8 +55,7 @@ def test_a_run_is_bit_identical_without_the_workarounds():
   before = xla_cpu.configure(unrolled_threefry=False, computed_once=False,
                              one_trip_loops=False, own_kernel=False,
                              blocked_prefix_sums=False, unpadded_stencils=False,
-                             dynamic_pad=False, padded_erosion=False,
-                             dry_tiles=False)
+                             dynamic_pad=False, dry_tiles=False)
   try:
     assert not any(xla_cpu.settings().values())
     digest, _ = run_digest()
@@ -78,18 +77,12 @@ def test_each_switch_changes_the_program():
   assert primitives({**on, "computed_once": False})["reduce_max"] < base["reduce_max"]
   # the particle rankings' cumsums (the float one over a drop's hemispheres stays)
   assert primitives({**on, "blocked_prefix_sums": False})["cumsum"] >= base["cumsum"] + 5
-  # erosion's boundary test: the counts of sum3 (edge rows put together) instead of
-  # slices of the smoothed map padded by an update of a zero grid...
-  summed = primitives({**on, "padded_erosion": False})
-  assert (summed["concatenate"], summed["dynamic_update_slice"]) == (
-      base["concatenate"] + 2, base["dynamic_update_slice"] - 1)
-  # ... and those counts with a pad per axis instead of edge rows
-  padded = primitives({**on, "padded_erosion": False, "unpadded_stencils": False})
-  assert padded["pad"] == summed["pad"] + 2
-  # smoothing's and erosion's padded maps: pads instead of updates of zero grids
+  # erosion's boundary test: a pad per axis instead of edge rows
+  assert primitives({**on, "unpadded_stencils": False})["pad"] == base["pad"] + 2
+  # smoothing's padded map: a pad instead of an update of a zero grid
   off = primitives({**on, "dynamic_pad": False})
-  assert (off["pad"], off["dynamic_update_slice"]) == (base["pad"] + 2,
-                                                       base["dynamic_update_slice"] - 2)
+  assert (off["pad"], off["dynamic_update_slice"]) == (base["pad"] + 1,
+                                                       base["dynamic_update_slice"] - 1)
 
 
 @pytest.mark.parametrize("shape", [(1,), (5,), (32,), (33,), (576,), (1025,), (70, 3)])

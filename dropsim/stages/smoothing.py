@@ -55,8 +55,7 @@ def sum3(x: jax.Array, axis: int, wrap: bool = False, outside: float = 0.0) -> j
   not as slices of a padded grid: XLA:CPU emits a ``pad`` fused into a stencil
   cell by cell, a branch per cell (``dropsim.xla_cpu``: ``unpadded_stencils``;
   the same sums, in the same order, with it off). Used by erosion's boundary
-  test (``boundary_cells``; ``erode`` on a pane that does not wrap reads a
-  padded map instead: ``xla_cpu.padded_erosion``).
+  test.
   """
   n = x.shape[axis]
   take = lambda a, b: jax.lax.slice_in_dim(x, a, b, axis=axis)
@@ -129,18 +128,7 @@ def erode(config: SimConfig, params: Params, height: jax.Array,
           exempt: jax.Array) -> jax.Array:
   """Boundary cells not in ``exempt`` keep exp(-erosion_speed dt / l) of their height."""
   keep = jnp.exp(-params.erosion_speed * params.dt / config.cell_size)
-  if xla_cpu.ACTIVE.padded_erosion and not periodic.any_wrap(config):
-    # The smoothed map written once into a zero grid (beyond the pane is dry), and
-    # the test and the erosion read from it in one pass: 4 compares of slices, no
-    # pad fused into the stencil and no concatenate (``dropsim.xla_cpu``:
-    # ``padded_erosion``; the same cells as ``boundary_cells``).
-    padded = xla_cpu.zero_pad1(height)
-    height = padded[1:-1, 1:-1]
-    dry_next = ((padded[:-2, 1:-1] <= 0) | (padded[2:, 1:-1] <= 0)
-                | (padded[1:-1, :-2] <= 0) | (padded[1:-1, 2:] <= 0))
-    eroding = (height > 0) & dry_next & ~exempt
-  else:
-    eroding = boundary_cells(height, config) & ~exempt
+  eroding = boundary_cells(height, config) & ~exempt
   return jnp.where(eroding, height * keep, height)
 
 
