@@ -70,7 +70,8 @@ def _contacts_of(config: SimConfig, owner: jax.Array, slots: jax.Array):
     found.append(jnp.where(last < hi, last, n))
   # A contact between the last one kept and the largest is one too many: the
   # smallest above the last, below hi. (As a min, like the reductions above: an
-  # any() over a bool mask cost a pass of its own, the step 2.50 -> 2.44 ms.)
+  # any() over a bool mask cost a pass of its own; the step 2.50 -> 2.44 ms at
+  # load 3.3, 1.954 -> 1.942 with both cores free.)
   overflow = jnp.min(jnp.where(cand > last, cand, n), axis=0) < hi
   return jnp.stack(found, axis=1), overflow
 
