@@ -122,11 +122,17 @@ def first_true(mask: jax.Array, size: int, fill: int) -> jax.Array:
   fill_value=fill)[0]`` through ``prefix_sum``."""
   if not xla_cpu.ACTIVE.blocked_prefix_sums:
     return jnp.nonzero(mask, size=size, fill_value=fill)[0].astype(jnp.int32)
-  n = mask.shape[0]
-  rank = prefix_sum(mask) - 1
+  return ranked_indices(mask, prefix_sum(mask) - 1, size, fill)
+
+
+def ranked_indices(mask: jax.Array, rank: jax.Array, size: int, fill: int) -> jax.Array:
+  """(size,) int32: each True entry's index i of the 1-D ``mask`` at position
+  ``rank[i]`` (its count of True entries before it), those ranked ``size`` on
+  dropped, ``fill`` where none lands: ``first_true`` from ranks however they were
+  counted."""
   at = jnp.where(mask & (rank < size), rank, size)
   return jnp.full((size,), fill, jnp.int32).at[at].set(
-      jnp.arange(n, dtype=jnp.int32), mode="drop", unique_indices=True)
+      jnp.arange(mask.shape[0], dtype=jnp.int32), mode="drop", unique_indices=True)
 
 
 def allocate_slots(alive: jax.Array, want: jax.Array) -> tuple[jax.Array, jax.Array]:

@@ -65,7 +65,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dropsim import ranges, xla_cpu
+from dropsim import _util, ranges, xla_cpu
 from dropsim.scenery import (BACKGROUNDS, ENVMAPS, _gaussian_blur, builtin_background,
                              builtin_envmap)
 from dropsim.types import SimConfig, State
@@ -724,10 +724,7 @@ def _listed(mask: Array, size: int) -> Array:
   within = mask.astype(jnp.float32) @ upto(cols, False)
   before = within[:, -1] @ upto(rows, True)
   rank = (within + before[:, None]).reshape(-1).astype(jnp.int32) - 1
-  flat = mask.reshape(-1)
-  at = jnp.where(flat & (rank < size), rank, size)
-  return jnp.full((size,), n, jnp.int32).at[at].set(jnp.arange(n, dtype=jnp.int32),
-                                                     mode="drop", unique_indices=True)
+  return _util.ranked_indices(mask.reshape(-1), rank, size, n)
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
