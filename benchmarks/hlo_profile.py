@@ -65,6 +65,21 @@ def _hlo_stage_of_op(hlo_text: str) -> dict[str, tuple[str, str]]:
   return {name: (v[0], stage_of(name)) for name, v in ops.items()}
 
 
+def trace_events(run: Callable[[], Any], logdir: str) -> tuple[str | None, list[dict]]:
+  """``run()`` under ``jax.profiler.trace(logdir)``: (the trace file, its events),
+  or (None, []) if no trace was written."""
+  import glob
+  import gzip
+  with jax.profiler.trace(logdir):
+    run()
+  traces = sorted(glob.glob(os.path.join(logdir, "plugins", "profile", "*", "*.trace.json.gz")))
+  if not traces:
+    return None, []
+  with gzip.open(traces[-1]) as f:
+    events = json.load(f)
+  return traces[-1], events["traceEvents"] if isinstance(events, dict) else events
+
+
 def profile_stages(jitted: Callable, args: tuple, *, calls: int = 3, donated=(),
                    steps_per_call: int = 1, logdir: str | None = None) -> dict[str, Any]:
   """Where the time of ``jitted(*args)`` goes, by PIPELINE stage, from a
@@ -77,8 +92,6 @@ def profile_stages(jitted: Callable, args: tuple, *, calls: int = 3, donated=(),
   step can run concurrently on the CPU's threads, so the shares are of op time,
   not of wall time.
   """
-  import glob
-  import gzip
   import tempfile
   logdir = logdir or tempfile.mkdtemp(prefix="dropsim-profile-")
   hlo = jitted.lower(*args).compile().as_text()
@@ -86,15 +99,10 @@ def profile_stages(jitted: Callable, args: tuple, *, calls: int = 3, donated=(),
   donated = set(donated)
   jax.block_until_ready(jitted(*_fresh_args(args, donated)))
   inputs = [_fresh_args(args, donated) for _ in range(calls)]
-  with jax.profiler.trace(logdir):
-    for a in inputs:
-      jax.block_until_ready(jitted(*a))
-  traces = sorted(glob.glob(os.path.join(logdir, "plugins", "profile", "*", "*.trace.json.gz")))
-  if not traces:
+  trace, events = trace_events(lambda: [jax.block_until_ready(jitted(*a)) for a in inputs],
+                               logdir)
+  if trace is None:
     return dict(error=f"no trace written under {logdir}")
-  with gzip.open(traces[-1]) as f:
-    events = json.load(f)
-  events = events["traceEvents"] if isinstance(events, dict) else events
   per_stage: dict[str, float] = {}
   matched = 0
   for e in events:
@@ -108,6 +116,6 @@ def profile_stages(jitted: Callable, args: tuple, *, calls: int = 3, donated=(),
   total = sum(per_stage.values()) or 1.0
   steps = calls * steps_per_call
   order = [n for n, _ in PIPELINE] + ["(outside the stages)"]
-  return dict(logdir=logdir, trace=traces[-1], ops_matched=matched,
+  return dict(logdir=logdir, trace=trace, ops_matched=matched,
               op_ms_per_step={s: per_stage.get(s, 0.0) / 1e3 / steps for s in order},
               share={s: per_stage.get(s, 0.0) / total for s in order})

@@ -17,9 +17,6 @@ from __future__ import annotations
 
 import argparse
 import collections
-import glob
-import gzip
-import json
 import os
 import sys
 import tempfile
@@ -55,12 +52,9 @@ def main(argv=None):
     fargs = (height, bg, m.shading_table(env))
   for _ in range(5):
     np.asarray(fn(*fargs))
-  with tempfile.TemporaryDirectory() as trace:
-    with jax.profiler.trace(trace):
-      for _ in range(args.calls):
-        np.asarray(fn(*fargs))
-    path = glob.glob(f"{trace}/**/*.trace.json.gz", recursive=True)[0]
-    events = json.load(gzip.open(path))["traceEvents"]
+  with tempfile.TemporaryDirectory() as logdir:
+    _, events = common.trace_events(
+        lambda: [np.asarray(fn(*fargs)) for _ in range(args.calls)], logdir)
   total, count = collections.Counter(), collections.Counter()
   for e in events:
     if e.get("ph") == "X" and "dur" in e:
@@ -69,7 +63,7 @@ def main(argv=None):
   print(f"{args.render} {args.case}, {args.calls} calls, load {os.getloadavg()[0]:.1f}")
   shown = 0
   for name, us in total.most_common():
-    if "profiler" in name or "contextlib" in name:
+    if "profiler" in name or "contextlib" in name or "render_profile.py" in name:
       continue
     print(f"  {us / args.calls / 1e3:7.3f} ms  {count[name] / args.calls:5.1f}x  {name[:80]}")
     shown += 1
