@@ -103,23 +103,11 @@ def pieces(blur, height, bg, env):
   c = jnp.clip(c0[:, None, None] + ring[None, None, :], 0, cols - 1)
   patch = jnp.maximum(height[r, c], 0.0)
 
-  def terms(patch, r0, c0, shading):
-    h = patch[:, 1:-1, 1:-1]
-    dx = patch[:, 1:-1, 2:] - patch[:, 1:-1, :-2]
-    dy = patch[:, 2:, 1:-1] - patch[:, :-2, 1:-1]
-    x = (c0[:, None, None] + ring[None, None, 1:-1]).astype(jnp.float32)
-    y = (r0[:, None, None] + ring[None, 1:-1, None]).astype(jnp.float32)
-    return R._pixel_terms(opts, h, dx, dy, x, y, shading, (rows, cols))
+  terms = functools.partial(R._tile_terms, opts, (rows, cols))
 
   t = jax.block_until_ready(jax.jit(terms)(patch, r0, c0, table))
   at = jnp.stack([r0, c0], -1)
   shaded = R._colour(opts, t, bg, defocused, table)
-  scatter = functools.partial(
-      jax.lax.scatter, dimension_numbers=jax.lax.ScatterDimensionNumbers(
-          update_window_dims=(1, 2, 3), inserted_window_dims=(),
-          scatter_dims_to_operand_dims=(0, 1)),
-      indices_are_sorted=True, unique_indices=True,
-      mode=jax.lax.GatherScatterMode.FILL_OR_DROP)
   out = {
       "terms": (jax.jit(terms), (patch, r0, c0, table)),
       "blend": (jax.jit(lambda t, b, d, s: R._colour(opts, t, b, d, s)), (t, bg, defocused, table)),
@@ -127,7 +115,7 @@ def pieces(blur, height, bg, env):
                      (t, bg, defocused, table)),
       "blend quad": (jax.jit(lambda t, b, d, s: colour(opts, "quad", t, b, d, s)),
                      (t, bg, defocused, table)),
-      "scatter": (jax.jit(lambda f, a, u: scatter(f, a, u)), (jnp.zeros_like(bg), at, shaded)),
+      "scatter": (jax.jit(R._write_tiles), (jnp.zeros_like(bg), at, shaded)),
       "dry frame": (jax.jit(lambda d: jnp.clip(d, 0.0, 1.0)), (defocused,)),
       "dry frame uint8": (jax.jit(R.to_uint8), (defocused,)),
       "ring max": (jax.jit(lambda h: ~(jnp.maximum(R._ring_max(h, 4, 4), 0.0) == 0)), (height,)),

@@ -659,25 +659,11 @@ def _shade_tiles(opts: RenderOptions, height: Array, background: Array, defocuse
     c = jnp.clip(c0[:, None, None] + ring_x, 0, cols - 1)
     patch = jnp.maximum(_texels(flat_height[:, None], r * cols + c, 1)[..., 0], 0.0)
     # (n, ty + 2, tx + 2)
-
-    def terms(patch, r0, c0, shading):
-      h = patch[:, 1:-1, 1:-1]
-      dx = patch[:, 1:-1, 2:] - patch[:, 1:-1, :-2]
-      dy = patch[:, 2:, 1:-1] - patch[:, :-2, 1:-1]
-      x = (c0[:, None, None] + ring_x[:, :, 1:-1]).astype(jnp.float32)
-      y = (r0[:, None, None] + ring_y[:, 1:-1, :]).astype(jnp.float32)
-      return _pixel_terms(opts, h, dx, dy, x, y, shading, (rows, cols))
-
-    pixel = xla_cpu.own_kernel(terms, shading, patch, r0, c0, shading)
+    pixel = xla_cpu.own_kernel(functools.partial(_tile_terms, opts, (rows, cols)), shading,
+                               patch, r0, c0, shading)
     colour = _colour(opts, pixel, background, defocused, shading)  # (n, ty, tx, 3)
     at = jnp.stack([jnp.where(none, rows, r0), c0], axis=-1)  # rows: dropped
-    return jax.lax.scatter(
-        frame, at, output(colour),
-        jax.lax.ScatterDimensionNumbers(update_window_dims=(1, 2, 3),
-                                        inserted_window_dims=(),
-                                        scatter_dims_to_operand_dims=(0, 1)),
-        indices_are_sorted=True, unique_indices=True,
-        mode=jax.lax.GatherScatterMode.FILL_OR_DROP)
+    return _write_tiles(frame, at, output(colour))
 
   # Passes of TILES_PER_BIG_PASS tiles while that many are left, then of
   # TILES_PER_PASS: fewer passes (each of a pass's ~14 kernels is split over the
@@ -694,6 +680,31 @@ def _shade_tiles(opts: RenderOptions, height: Array, background: Array, defocuse
     start = big_passes * big
   passes = (count - start + per_pass - 1) // per_pass
   return jax.lax.fori_loop(0, passes, functools.partial(one_pass, start, per_pass), frame)
+
+
+def _tile_terms(opts: RenderOptions, frame: tuple[int, int], patch: Array, r0: Array,
+                c0: Array, shading: Array) -> tuple[Array, ...]:
+  """``_pixel_terms`` of tiles from their heights with a 1-pixel ring, ``patch``
+  (n, ty + 2, tx + 2), whose top-left pixels are at rows ``r0``, columns ``c0`` (n,)
+  of the (rows, cols) ``frame``: (n, ty, tx) each."""
+  ty, tx = patch.shape[1] - 2, patch.shape[2] - 2
+  h = patch[:, 1:-1, 1:-1]
+  dx = patch[:, 1:-1, 2:] - patch[:, 1:-1, :-2]
+  dy = patch[:, 2:, 1:-1] - patch[:, :-2, 1:-1]
+  x = (c0[:, None, None] + jnp.arange(tx, dtype=jnp.int32)[None, None, :]).astype(jnp.float32)
+  y = (r0[:, None, None] + jnp.arange(ty, dtype=jnp.int32)[None, :, None]).astype(jnp.float32)
+  return _pixel_terms(opts, h, dx, dy, x, y, shading, frame)
+
+
+def _write_tiles(frame: Array, at: Array, tiles: Array) -> Array:
+  """``frame`` (rows, cols, 3) with the (n, ty, tx, 3) ``tiles`` written at their
+  top-left pixels ``at`` (n, 2) (row, column); a row of ``rows`` drops a tile."""
+  return jax.lax.scatter(
+      frame, at, tiles,
+      jax.lax.ScatterDimensionNumbers(update_window_dims=(1, 2, 3), inserted_window_dims=(),
+                                      scatter_dims_to_operand_dims=(0, 1)),
+      indices_are_sorted=True, unique_indices=True,
+      mode=jax.lax.GatherScatterMode.FILL_OR_DROP)
 
 
 def _ring_max(x: Array, ty: int, tx: int) -> Array:
