@@ -2,12 +2,39 @@
 memory maps that compiled executables hold, and the order in which the test files
 are handed to the workers."""
 
+import os
+import shutil
+import tempfile
+
 import jax
 import pytest
 
 import dropsim
 
 jax.config.update("jax_numpy_dtype_promotion", "strict")
+
+# --- One compilation cache for the whole run ----------------------------------------
+# Most of the suite's time is XLA compiling steps. The two xdist workers, and the
+# interpreters that tests start (dropsim run, the notebooks, a wheel install),
+# compile many of the same programs; a persistent cache that all of them share
+# compiles each once per run. It is made empty for every run (a temporary folder
+# the first process creates and the others inherit through the environment, the
+# same one for every worker) and removed at the end, so a run never reads what an
+# earlier run or another checkout compiled. Hits give the executable that was
+# compiled, so results are the same bit for bit.
+CACHE_ENV = "DROPSIM_TEST_COMPILATION_CACHE"
+_OWN_CACHE = CACHE_ENV not in os.environ
+if _OWN_CACHE:
+  os.environ[CACHE_ENV] = tempfile.mkdtemp(prefix="dropsim-test-xla-cache-")
+  os.environ["JAX_COMPILATION_CACHE_DIR"] = os.environ[CACHE_ENV]
+  os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.5"
+jax.config.update("jax_compilation_cache_dir", os.environ[CACHE_ENV])
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
+def pytest_unconfigure(config):
+  if _OWN_CACHE:
+    shutil.rmtree(os.environ[CACHE_ENV], ignore_errors=True)
 
 # --- Longest files first -----------------------------------------------------------
 # xdist (--dist loadfile) hands whole files to the workers in collection order, each

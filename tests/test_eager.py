@@ -19,28 +19,40 @@ PARAMS = dropsim.Params(spawn_rate=300.0)
 
 
 class CountCompiles:
-  """Counts XLA backend compiles (jax.monitoring) inside a ``with`` block."""
+  """Counts executables compiled inside a ``with`` block (jax.monitoring): XLA
+  backend compiles, and loads from the suite's persistent compilation cache
+  (``conftest.py``), which stand for a compile another process of the run made."""
 
   EVENT = "/jax/core/compile/backend_compile_duration"
+  CACHE_HIT = "/jax/compilation_cache/cache_hits"
 
   def __enter__(self):
     self.count = 0
     self._on = True
 
-    def listener(event, duration, **kwargs):
+    def on_duration(event, duration, **kwargs):
       if self._on and event == self.EVENT:
         self.count += 1
 
-    self._listener = listener
-    jax.monitoring.register_event_duration_secs_listener(listener)
+    def on_event(event, **kwargs):
+      if self._on and event == self.CACHE_HIT:
+        self.count += 1
+
+    self._listeners = (on_duration, on_event)
+    jax.monitoring.register_event_duration_secs_listener(on_duration)
+    jax.monitoring.register_event_listener(on_event)
     return self
 
   def __exit__(self, *exc):
     self._on = False
-    try:
-      jax.monitoring.unregister_event_duration_listener(self._listener)
-    except (AttributeError, ValueError):
-      pass
+    on_duration, on_event = self._listeners
+    for unregister, listener in ((jax.monitoring.unregister_event_duration_listener,
+                                  on_duration),
+                                 (jax.monitoring.unregister_event_listener, on_event)):
+      try:
+        unregister(listener)
+      except ValueError:
+        pass
 
 
 def map_count() -> int:
