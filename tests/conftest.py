@@ -40,17 +40,17 @@ def pytest_unconfigure(config):
 # xdist (--dist loadfile) hands whole files to the workers in collection order, each
 # worker taking the next when it is done; the longest first keeps one long file from
 # running alone at the end while the other core idles. Seconds per file from a
-# --durations run on 2 cores (only the order matters; files not listed go last).
+# --durations=0 run on 2 cores with the compilation cache below (only the order
+# matters; files not listed, each under 20 s, go last).
 FILE_SECONDS = {
-    "test_realism.py": 340, "test_beyond.py": 220, "test_config.py": 220,
-    "test_notebooks.py": 210, "test_gradients.py": 200, "test_stretch.py": 165,
-    "test_heightmap.py": 160, "test_stages.py": 140, "test_eager.py": 140,
-    "test_simulation.py": 140, "test_augment.py": 125, "test_cli.py": 115,
-    "test_sweep.py": 110, "test_xla_cpu.py": 105, "test_ensemble.py": 90,
-    "test_dataset.py": 85, "test_wiper.py": 85, "test_merge.py": 80,
-    "test_render.py": 75, "test_wrap.py": 70, "test_fuzz.py": 70,
-    "test_session.py": 50, "test_install.py": 40, "test_checkpoint.py": 35,
-    "test_readme.py": 30, "test_texture.py": 25,
+    "test_notebooks.py": 210, "test_beyond.py": 205, "test_gradients.py": 190,
+    "test_config.py": 130, "test_realism.py": 130, "test_simulation.py": 110,
+    "test_augment.py": 100, "test_cli.py": 95, "test_sweep.py": 95,
+    "test_ensemble.py": 90, "test_stretch.py": 90, "test_eager.py": 85,
+    "test_heightmap.py": 80, "test_stages.py": 70, "test_wiper.py": 70,
+    "test_merge.py": 65, "test_render.py": 60, "test_xla_cpu.py": 60,
+    "test_dataset.py": 45, "test_fuzz.py": 35, "test_wrap.py": 25,
+    "test_install.py": 20,
 }
 
 
