@@ -1,6 +1,7 @@
-"""Shared test set-up: strict dtype promotion, small configs, keys, a bound on the
-memory maps that compiled executables hold, and the order in which the test files
-are handed to the workers."""
+"""Shared test set-up: strict dtype promotion, one compilation cache for the run's
+processes, small configs, keys, a bound on the memory maps that compiled
+executables hold, and the order in which the test files are handed to the
+workers."""
 
 import os
 import shutil

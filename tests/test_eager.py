@@ -46,12 +46,11 @@ class CountCompiles:
   def __exit__(self, *exc):
     self._on = False
     on_duration, on_event = self._listeners
-    for unregister, listener in ((jax.monitoring.unregister_event_duration_listener,
-                                  on_duration),
-                                 (jax.monitoring.unregister_event_listener, on_event)):
+    for name, listener in (("unregister_event_duration_listener", on_duration),
+                           ("unregister_event_listener", on_event)):
       try:
-        unregister(listener)
-      except ValueError:
+        getattr(jax.monitoring, name)(listener)
+      except (AttributeError, ValueError):
         pass
 
 
