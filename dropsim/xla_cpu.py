@@ -114,7 +114,7 @@ def _from_environment() -> Workarounds:
   if value not in ("0", "1", "false", "true", "off", "on"):
     raise ValueError(f"DROPSIM_XLA_CPU_WORKAROUNDS={value!r}: use 1 (on) or 0 (off)")
   on = value in ("1", "true", "on")
-  return Workarounds(on, on, on, on, on, on, on, on)
+  return Workarounds(**{f.name: on for f in dataclasses.fields(Workarounds)})
 
 
 ACTIVE = _from_environment()
