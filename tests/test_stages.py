@@ -266,6 +266,61 @@ def test_each_cell_of_a_region_counts_and_no_other(params, mass):
                                  err_msg=f"water at ({dx}, {dy})")
 
 
+MANY = dropsim.SimConfig(height=96, width=96, capacity=256)
+
+
+def test_many_moving_drops_each_steer_by_their_own_regions(params):
+  """More moving drops than one trip of the hard choice reads (direction's
+  ``DIRECTION_CHUNK`` = 64), between resting drops and dead slots: each moving drop
+  turns to the region the rule of §4.1 picks from its own 27 cells (NumPy sums of
+  the stated geometry: most water, else highest affinity), keeping its speed, and
+  the others stay put."""
+  rng = np.random.default_rng(11)
+  n_drops, mass = 200, 1e-4
+  cells = rng.choice(MANY.height * MANY.width, n_drops, replace=False)
+  pos = np.stack([cells % MANY.width, cells // MANY.width], -1).astype(np.float32)
+  pos += rng.uniform(-0.3, 0.3, pos.shape).astype(np.float32)  # rounds to its cell
+  kind = rng.choice(3, n_drops, p=[0.75, 0.15, 0.10])  # moving, resting, dead
+  vel = np.where((kind == 0)[:, None], [[0.0, 100.0]], 0.0).astype(np.float32)
+  state = dropsim.add_drops(MANY, dry_state(MANY, params), pos, [mass] * n_drops, vel)
+  p = state.particles
+  slot = {int(i): k for k, i in enumerate(np.asarray(p.id)) if np.asarray(p.alive)[k]}
+  slots = np.array([slot[i] for i in range(n_drops)])  # serial i -> its slot
+  dead = np.zeros(MANY.capacity, bool)
+  dead[slots[kind == 2]] = True
+  p = p.replace(alive=p.alive & ~jnp.asarray(dead), mass=jnp.where(dead, 0.0, p.mass))
+  height = np.where(rng.uniform(size=(MANY.height, MANY.width)) < 0.02,
+                    rng.uniform(0.1, 1.0, (MANY.height, MANY.width)), 0.0).astype(np.float32)
+  affinity = rng.uniform(size=(MANY.height, MANY.width)).astype(np.float32)
+  state = state.replace(particles=p, height=jnp.asarray(height), affinity=jnp.asarray(affinity))
+  assert np.sum(kind == 0) > 2 * 64  # three trips
+
+  out = direction(MANY, params, state)
+  d = math.ceil(reference.drop_radius(MANY, params, mass)) + 2
+  got_vel, got_pos = np.asarray(out.particles.vel), np.asarray(out.particles.pos)
+  steered = set()
+  for i in range(n_drops):
+    k, cx, cy = slots[i], *np.round(pos[i]).astype(int)
+    if kind[i] != 0:
+      assert np.all(got_vel[k] == 0.0) and np.all(got_pos[k] == pos[i]), f"drop {i}"
+      continue
+    def region_sum(grid, dx):
+      ys, xs = np.mgrid[cy + d - 1:cy + d + 2, cx + dx - 1:cx + dx + 2]
+      inside = (xs >= 0) & (xs < MANY.width) & (ys >= 0) & (ys < MANY.height)
+      return np.where(inside, grid[np.clip(ys, 0, MANY.height - 1),
+                                   np.clip(xs, 0, MANY.width - 1)], 0.0).astype(np.float64).sum()
+    water = [region_sum(height, dx) for dx in SIDEWAYS]
+    liking = [region_sum(affinity, dx) for dx in SIDEWAYS]
+    if max(water) > 0 or max(liking) > min(liking):
+      picks = [int(np.argmax(water if max(water) > 0 else liking))]
+      steered.add(picks[0])
+    else:  # all three regions off the pane: a random one
+      picks = [0, 1, 2]
+    assert any(np.allclose(got_vel[k] / 100.0, unit_towards(SIDEWAYS[j], d), atol=1e-6)
+               for j in picks), f"moving drop {i} (slot {k}): {got_vel[k]}, wanted {picks}"
+  assert steered == {0, 1, 2}
+
+
 def test_random_choice_is_uniform_over_the_three_regions(params):
   """No water, no difference in affinity: each region a third of the time (§4.1)."""
   n = 900

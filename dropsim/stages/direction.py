@@ -25,6 +25,18 @@ moves towards the point itself. For f = (0, 1), the paper's gravity, s = (1, 0) 
 the centres are the integers (dx, d) above, exactly. With ``SimConfig.stretch`` a
 moving drop's footprint reaches a s along its motion (``footprint.stretch_factor``),
 so d = ceil(a s) + 2: the regions still lie beyond its own water.
+
+Cost: only a moving particle (s > 0) needs its regions read; a resting or dead
+one stays where it is whatever the choice. In the hard mode the moving
+particles are listed (``_util.first_true``) and their 27-cell reads of both maps
+run ``DIRECTION_CHUNK`` at a time in a while loop of as many trips as there are
+moving particles, not over every slot: in rain most drops rest (~80 of 500
+move at 500^2), so the cost follows the moving drops, not the live count nor the
+capacity (benchmarks/README.md, "Seventh round"). The choice is an integer
+(stop-gradient) either way; the region centres and the unit vectors, through
+which gradients reach the drive, are computed for every slot outside the loop.
+The relaxed mode reads every slot's regions (its softmax is differentiable in
+the maps).
 """
 
 from __future__ import annotations
@@ -37,6 +49,7 @@ from dropsim.footprint import drop_radius
 from dropsim.types import Params, SimConfig, State
 
 REGION_DX = (-3, 0, 3)
+DIRECTION_CHUNK = 64  # moving particles whose regions one trip of the hard choice reads
 
 
 def region_cells(pos: jax.Array, radius: jax.Array, forward: jax.Array | None = None
@@ -108,13 +121,16 @@ def choose_direction(config: SimConfig, params: Params, state: State) -> State:
   forward = drive.drive_direction(params, drive.drive_vector(params, safe_mass, wind))
   xs, ys, centre = region_cells(p.pos, radius, forward)
   wrap = (config.wrap_x, config.wrap_y)
-  water = _sum_regions(state.height, xs, ys, wrap)  # (n, 3)
-  affinity = _sum_regions(state.affinity, xs, ys, wrap)
-  unit = centre / jnp.linalg.norm(centre, axis=-1, keepdims=True)  # (n, 3, 2)
+  # |centre| as x^2 + y^2 written out: the same bits as jnp.linalg.norm, whose sum
+  # over 2 entries XLA:CPU hands to a library reduction (-2.4 to -3.6 % of the
+  # 500^2 step at capacity 1152, in-process A/B; equal at 576).
+  length = jnp.sqrt(centre[..., 0] * centre[..., 0] + centre[..., 1] * centre[..., 1])
+  unit = centre / length[..., None]  # (n, 3, 2)
 
-  has_water = jnp.max(water, axis=-1) > 0
-  distinct = jnp.max(affinity, axis=-1) > jnp.min(affinity, axis=-1)
   if config.relaxed_direction:
+    water = _sum_regions(state.height, xs, ys, wrap)  # (n, 3)
+    affinity = _sum_regions(state.affinity, xs, ys, wrap)
+    has_water = jnp.max(water, axis=-1) > 0
     score = jnp.where(has_water[:, None], water, affinity)
     scale = jnp.max(jnp.abs(score), axis=-1, keepdims=True)
     score = score / jnp.where(scale > 0, scale, 1.0)
@@ -125,9 +141,52 @@ def choose_direction(config: SimConfig, params: Params, state: State) -> State:
     words = _util.random_words(_util.stage_key(state.key, state.step, _util.DIRECTION),
                                speed.shape)
     random_choice = _util.small_ints(words, 3, 1)[:, 0]
-    choice = jnp.where(has_water, jnp.argmax(water, axis=-1),
-                       jnp.where(distinct, jnp.argmax(affinity, axis=-1), random_choice))
+    choice = _hard_choice(config, state, p.alive & (speed > 0), p.pos, radius, forward,
+                          random_choice)
     w = jnp.take_along_axis(unit, choice[:, None, None], axis=1)[:, 0]
   vel = speed[:, None] * w
   pos = p.pos + vel * params.dt
   return state.replace(particles=p.replace(vel=vel, prev_pos=p.pos, pos=pos))
+
+
+def _choose(water: jax.Array, affinity: jax.Array, random_choice: jax.Array) -> jax.Array:
+  """§4.1's rule for (k, 3) region sums: the most water, else the highest affinity,
+  else ``random_choice`` (k,): (k,) int32 in 0..2."""
+  has_water = jnp.max(water, axis=-1) > 0
+  distinct = jnp.max(affinity, axis=-1) > jnp.min(affinity, axis=-1)
+  return jnp.where(has_water, jnp.argmax(water, axis=-1),
+                   jnp.where(distinct, jnp.argmax(affinity, axis=-1),
+                             random_choice)).astype(jnp.int32)
+
+
+def _hard_choice(config: SimConfig, state: State, moving: jax.Array, pos: jax.Array,
+                 radius: jax.Array, forward: jax.Array, random_choice: jax.Array
+                 ) -> jax.Array:
+  """The hard mode's region choice, (n,) int32 in 0..2, for the ``moving`` (n,)
+  particles; 1 (straight ahead) for the others, whose speed is 0.
+
+  The moving particles are listed in slot order and read ``DIRECTION_CHUNK`` at a
+  time, in a while loop of ceil(moving / DIRECTION_CHUNK) trips (module
+  docstring, "Cost"): each particle's choice is what reading every slot gives,
+  the same sums of the same cells. Integer, so nothing here is differentiated
+  (inputs stop-gradient; the while loop is not reverse-differentiable).
+  """
+  n = config.capacity
+  k = min(DIRECTION_CHUNK, n)
+  order = _util.first_true(moving, -(-n // k) * k, n)  # then n: no particle
+  count = jnp.sum(moving, dtype=jnp.int32)
+  pos, radius, forward = (jax.lax.stop_gradient(x) for x in (pos, radius, forward))
+  height, affinity = (jax.lax.stop_gradient(x) for x in (state.height, state.affinity))
+  wrap = (config.wrap_x, config.wrap_y)
+
+  def trip(carry):
+    t, choice = carry
+    slots = jax.lax.dynamic_slice(order, (t * k,), (k,))
+    at = jnp.minimum(slots, n - 1)  # the fill rows read a real slot; not written
+    xs, ys, _ = region_cells(pos[at], radius[at], forward[at])
+    picked = _choose(_sum_regions(height, xs, ys, wrap),
+                     _sum_regions(affinity, xs, ys, wrap), random_choice[at])
+    return t + 1, choice.at[slots].set(picked, mode="drop")
+
+  init = (jnp.int32(0), jnp.ones((n,), jnp.int32))
+  return jax.lax.while_loop(lambda c: c[0] * k < count, trip, init)[1]
