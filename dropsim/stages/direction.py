@@ -119,6 +119,8 @@ def choose_direction(config: SimConfig, params: Params, state: State) -> State:
   safe_mass = jnp.where(p.alive & (p.mass > 0), p.mass, 1.0)
   wind = drive.wind_velocity(config, params, state.key, state.step)
   forward = drive.drive_direction(params, drive.drive_vector(params, safe_mass, wind))
+  # Every slot's centres (the gradients' path); its cells xs, ys are read by the
+  # relaxed mode only (unused in the hard mode, and removed by XLA there).
   xs, ys, centre = region_cells(p.pos, radius, forward)
   wrap = (config.wrap_x, config.wrap_y)
   # |centre| as x^2 + y^2 written out: the same bits as jnp.linalg.norm, whose sum
