@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import operator
 
 import jax
 import jax.numpy as jnp
@@ -213,6 +214,24 @@ def normal_from_words(w1: jax.Array, w2: jax.Array) -> jax.Array:
   u1 = 1.0 - unit_float(w1)  # (0, 1]
   u2 = unit_float(w2)
   return jnp.sqrt(-2.0 * jnp.log(u1)) * jnp.cos(2.0 * jnp.pi * u2)
+
+
+def static_steps(caller: str, num_steps) -> int:
+  """``num_steps`` as a Python int >= 0; TypeError / ValueError naming ``caller``."""
+  try:
+    num_steps = operator.index(num_steps)
+  except TypeError:
+    raise TypeError(f"{caller}: num_steps must be a static int, got "
+                    f"{type(num_steps).__name__} {num_steps!r}") from None
+  if num_steps < 0:
+    raise ValueError(f"{caller}: num_steps must be >= 0, got {num_steps}")
+  return num_steps
+
+
+def is_traced(tree) -> bool:
+  """Whether any leaf of ``tree`` is a tracer (the call is inside a user's ``jit``,
+  ``vmap``, ``grad`` or ``scan``)."""
+  return any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(tree))
 
 
 # Static callables ------------------------------------------------------------------

@@ -45,10 +45,11 @@ from typing import Any, Callable, Sequence
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from dropsim import _util
-from dropsim.pipeline import rollout
+from dropsim.pipeline import rollout, run_steps
 from dropsim.state import init
 from dropsim.types import Params, SimConfig, State
 
@@ -162,8 +163,13 @@ def resolve_method(method: str, devices: int = 1, platform: str | None = None) -
 
 
 def _members_rollout(config, num_steps, observe, method, batch_chunk):
-  """(params, states) -> rollout of every member, by ``method``."""
-  one = lambda p, s: rollout(config, p, s, num_steps, observe)
+  """(params, states) -> rollout of every member, by ``method``. ``num_steps``: a
+  static int, or (``observe`` None) a traced int32 bound shared by the members
+  (:func:`dropsim.pipeline.run_steps`)."""
+  if isinstance(num_steps, int):
+    one = lambda p, s: rollout(config, p, s, num_steps, observe)
+  else:
+    one = lambda p, s: (run_steps(config, p, s, num_steps), None)
   if method == "vmap":
     return jax.vmap(one)
   if method == "map":
@@ -182,7 +188,8 @@ def ensemble_rollout(config: SimConfig, params: Params, states: State, num_steps
   (to float32 rounding). Pure; jitted where it is defined (config, num_steps,
   observe, method and batch_chunk static; ``observe`` compared as by
   :func:`dropsim.rollout`), so eager calls reuse one executable, and inlined under
-  a user's ``jit``.
+  a user's ``jit``. Called eagerly without ``observe``, the step count is a traced
+  loop bound (:func:`dropsim.pipeline.run_steps`): one executable for every count.
 
   Args:
     config: static configuration.
@@ -205,6 +212,10 @@ def ensemble_rollout(config: SimConfig, params: Params, states: State, num_steps
   """
   method = resolve_method(method)
   batch_size(states)
+  num_steps = _util.static_steps("ensemble_rollout", num_steps)
+  if observe is None and num_steps < 2**31 and not _util.is_traced((params, states)):
+    return _ensemble_steps(config, params, states, np.int32(num_steps), method,
+                           batch_chunk), None
   return _ensemble_rollout(config, params, states, num_steps,
                            None if observe is None else _util.StaticCallable(observe),
                            method, batch_chunk)
@@ -214,6 +225,15 @@ def ensemble_rollout(config: SimConfig, params: Params, states: State, num_steps
 def _ensemble_rollout(config, params, states, num_steps, observe, method, batch_chunk):
   params = broadcast_params(params, batch_size(states))
   return _members_rollout(config, num_steps, observe, method, batch_chunk)(params, states)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 4, 5))
+def _ensemble_steps(config, params, states, num_steps, method, batch_chunk):
+  """``ensemble_rollout`` called eagerly without ``observe``: the step count is a
+  traced loop bound, so one executable serves every count (the same bits)."""
+  params = broadcast_params(params, batch_size(states))
+  return _members_rollout(config, num_steps, observe=None, method=method,
+                          batch_chunk=batch_chunk)(params, states)[0]
 
 
 # Devices ---------------------------------------------------------------------------
@@ -291,11 +311,19 @@ def sharded_init(config: SimConfig, params: Params, keys: Array, mesh: Mesh | No
 @functools.lru_cache(maxsize=64)
 def _sharded_rollout_fn(config: SimConfig, num_steps: int, observe, mesh: Mesh, axis: str,
                         method: str, batch_chunk: int | None):
+  """The jitted sharded rollout; ``num_steps`` None: (params, states, count) ->
+  final states, the count an int32 input (one executable for every count)."""
   spec = PartitionSpec(axis)
-  local = _members_rollout(config, num_steps, observe, method, batch_chunk)  # B / n members
-
   sharding = NamedSharding(mesh, spec)
   # Members are independent, so each device runs its own and nothing crosses devices.
+  if num_steps is None:
+    local = lambda p, s, n: _members_rollout(config, n, None, method, batch_chunk)(p, s)[0]
+    replicated = NamedSharding(mesh, PartitionSpec())
+    mapped = jax.shard_map(local, mesh=mesh, in_specs=(spec, spec, PartitionSpec()),
+                           out_specs=spec, check_vma=False)
+    return jax.jit(mapped, in_shardings=(sharding, sharding, replicated),
+                   out_shardings=sharding)
+  local = _members_rollout(config, num_steps, observe, method, batch_chunk)  # B / n members
   mapped = jax.shard_map(local, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
   return jax.jit(mapped, in_shardings=sharding, out_shardings=sharding)
 
@@ -314,7 +342,8 @@ def sharded_rollout(config: SimConfig, params: Params, states: State, num_steps:
   observations (B, num_steps, ...), each split along the batch over the devices.
   Results equal :func:`ensemble_rollout`'s. The jitted function is cached per
   (config, num_steps, observe, mesh, axis, method, batch_chunk), ``observe``
-  compared as by :func:`dropsim.rollout` (the same lambda written again hits it).
+  compared as by :func:`dropsim.rollout` (the same lambda written again hits it);
+  called eagerly without ``observe``, one serves every ``num_steps``.
 
   On several hosts, call ``jax.distributed.initialize()`` first in every process
   and build ``states`` with :func:`sharded_init`.
@@ -327,6 +356,10 @@ def sharded_rollout(config: SimConfig, params: Params, states: State, num_steps:
   params = shard_ensemble(broadcast_params(params, batch), mesh, axis)
   states = shard_ensemble(states, mesh, axis)
   method = resolve_method(method, _mesh_size(mesh, axis), mesh.devices.flat[0].platform)
+  num_steps = _util.static_steps("sharded_rollout", num_steps)
+  if observe is None and num_steps < 2**31 and not _util.is_traced((params, states)):
+    fn = _sharded_rollout_fn(config, None, None, mesh, axis, method, batch_chunk)
+    return fn(params, states, np.int32(num_steps)), None
   observe = None if observe is None else _util.StaticCallable(observe)
   return _sharded_rollout_fn(config, num_steps, observe, mesh, axis, method,
                              batch_chunk)(params, states)

@@ -2,18 +2,18 @@
 
 ``step`` and ``rollout`` are jitted where they are defined: called eagerly they
 compile once per static configuration (``SimConfig``; for ``rollout`` also
-``num_steps`` and ``observe``) and reuse that executable; inside a user's ``jit``,
-``vmap``, ``grad`` or ``scan`` they are inlined, exactly as the plain functions
-were.
+``observe``, and ``num_steps`` where ``observe`` is given) and reuse that
+executable; inside a user's ``jit``, ``vmap``, ``grad`` or ``scan`` they are
+inlined, exactly as the plain functions were.
 """
 
 from __future__ import annotations
 
 import functools
-import operator
 from typing import Any, Callable
 
 import jax
+import numpy as np
 
 from dropsim import _util
 from dropsim.stages import PIPELINE
@@ -58,23 +58,41 @@ def rollout(config: SimConfig, params: Params, state: State, num_steps: int,
     (final state, observations or None). Random streams depend on ``state.step``
     only, so ``rollout(n)`` then ``rollout(m)`` equals ``rollout(n + m)``.
 
-  Jitted here: eager calls reuse one executable per (config, num_steps, observe);
-  under a user's ``jit`` it is inlined.
+  Jitted here: eager calls reuse one executable per (config, observe), and with
+  ``observe`` None one per config whatever ``num_steps`` is (the count is then a
+  traced loop bound: :func:`run_steps`; the same bits as the scan). Under a user's
+  ``jit``, ``vmap`` or ``grad`` it is inlined as a ``lax.scan`` of static length
+  (reverse-mode differentiable).
 
   Raises:
     ValueError: a concrete nonzero wind or gust in ``params`` with
       ``config.wind`` off (the step would ignore it).
   """
-  try:
-    num_steps = operator.index(num_steps)
-  except TypeError:
-    raise TypeError(f"rollout: num_steps must be a static int, got "
-                    f"{type(num_steps).__name__} {num_steps!r}") from None
-  if num_steps < 0:
-    raise ValueError(f"rollout: num_steps must be >= 0, got {num_steps}")
+  num_steps = _util.static_steps("rollout", num_steps)
   _refuse_ignored_wind(config, params)
+  if observe is None and num_steps < 2**31 and not _util.is_traced((params, state)):
+    return _eager_steps(config, params, state, np.int32(num_steps)), None
   return _rollout(config, params, state, num_steps,
                   None if observe is None else _util.StaticCallable(observe))
+
+
+def run_steps(config: SimConfig, params: Params, state: State, num_steps) -> State:
+  """The state after ``num_steps`` steps, for a count that may be traced (an int32
+  scalar): a ``lax.fori_loop``, so one program serves every count.
+
+  The same bits as ``rollout(config, params, state, n)[0]``: the loop's body is the
+  step either way (tests/test_eager.py; when it came, also on a wrapped windy pane,
+  a rainy 96x64 one and vmapped and mapped ensembles). A while loop with a traced
+  bound is not reverse-mode differentiable; ``rollout``, whose count is static, is.
+  ``num_steps`` <= 0 returns ``state``.
+  """
+  return jax.lax.fori_loop(0, num_steps, lambda _, s: step(config, params, s), state)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _eager_steps(config, params, state, num_steps):
+  """``rollout`` called eagerly without ``observe``: one executable per config."""
+  return run_steps(config, params, state, num_steps)
 
 
 def _refuse_ignored_wind(config: SimConfig, params: Params) -> None:

@@ -173,3 +173,49 @@ def test_other_entry_points_compile_once_when_called_eagerly():
         jax.block_until_ready(call(i))
     assert compiles.count == 0, f"call {calls.index(call)} compiled again"
   # (The others ran op by op before: slow, but each primitive compiled once.)
+
+
+def _leaves_equal(a, b) -> bool:
+  def raw(x):
+    return np.asarray(jax.random.key_data(x) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key)
+                      else x)
+  la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
+  return len(la) == len(lb) and all(np.array_equal(raw(x), raw(y)) for x, y in zip(la, lb))
+
+
+def test_eager_rollouts_of_any_length_share_one_executable_with_the_scans_bits():
+  """Without an observer, an eager rollout's step count is a loop bound: counts of
+  1, 2, 3 and 0 (a session's chunks and remainder, a notebook's "a few more") run
+  one executable, and the states are the bits of the user's jitted scan of the same
+  count (the loop body is the same step)."""
+  state = dropsim.init(CONFIG, PARAMS, jax.random.key(5))
+  state = dropsim.add_drops(CONFIG, state, [[48.0, 10.0], [20.0, 30.0]], [2e-4, 4e-5])
+  jax.block_until_ready(dropsim.rollout(CONFIG, PARAMS, state, 1))  # compiled here or before
+  with CountCompiles() as compiles:
+    two, obs = dropsim.rollout(CONFIG, PARAMS, state, 2)
+    five, _ = dropsim.rollout(CONFIG, PARAMS, two, 3)
+    same, _ = dropsim.rollout(CONFIG, PARAMS, five, 0)
+    jax.block_until_ready((two, five, same))
+  assert compiles.count == 0, f"{compiles.count} compiles for counts 2, 3 and 0"
+  assert obs is None
+  assert int(np.asarray(five.step)) == int(np.asarray(state.step)) + 5
+  assert _leaves_equal(same, five)
+  # The user's jit of the same 1-step rollout as the first test's (a persistent-cache
+  # hit when the file runs in order): a scan, inlined.
+  user_rollout = jax.jit(lambda p, s: dropsim.rollout(CONFIG, p, s, 1))
+  scanned = state
+  for _ in range(5):
+    scanned = user_rollout(PARAMS, scanned)[0]
+  assert _leaves_equal(scanned, five)
+  assert int(np.asarray(dropsim.live_count(five))) >= 2
+
+  # An ensemble too (its members' bits against the scan's: checked once by a script,
+  # not here, where it would cost another compile of the vmapped step).
+  keys = jax.random.split(jax.random.key(6), 2)
+  members = dropsim.init_ensemble(CONFIG, PARAMS, keys)
+  eager = dropsim.ensemble_rollout(CONFIG, PARAMS, members, 2, method="vmap")[0]
+  with CountCompiles() as compiles:
+    eager = dropsim.ensemble_rollout(CONFIG, PARAMS, eager, 1, method="vmap")[0]
+    jax.block_until_ready(eager)
+  assert compiles.count == 0
+  assert np.asarray(eager.step).tolist() == [3, 3]

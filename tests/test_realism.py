@@ -14,7 +14,10 @@ import dropsim
 from dropsim import config as cfgmod
 from dropsim import metrics
 
-run = jax.jit(dropsim.rollout, static_argnums=(0, 3, 4))
+# The eager entry point, as users call it: without an observer one executable per
+# config serves every step count (the count is a loop bound; test_eager checks the
+# bits against a jitted scan), and observers compare by what they compute.
+run = dropsim.rollout
 
 
 def advance(config, params, state, steps, chunk):

@@ -14,7 +14,10 @@ from conftest import dry_state
 
 CONFIG = dropsim.SimConfig(height=48, width=40, capacity=64)
 RAIN = dropsim.Params(spawn_rate=300.0)
-rollout = jax.jit(dropsim.rollout, static_argnums=(0, 3, 4))
+# The eager entry point, as users call it: without an observer one executable per
+# config serves every step count (the count is a loop bound; test_eager checks the
+# bits against a jitted scan), and observers compare by what they compute.
+rollout = dropsim.rollout
 
 
 def ledger_error(state):
