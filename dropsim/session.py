@@ -5,10 +5,11 @@ Library code that ``dropsim run``, ``dropsim sweep`` and ``dropsim dataset`` sha
 
 * :func:`initial_state`: a scenario's state at step 0 (a dry pane from its seed,
   plus the drops it places).
-* :func:`advance`: ``num_steps`` steps on :func:`dropsim.rollout`, in chunks of
-  ``chunk`` steps. Every chunk is the same compiled rollout (one executable per
-  (config, chunk)), and random streams depend on ``state.step`` only, so any
-  chunking gives the same state bit for bit.
+* :func:`advance`: ``num_steps`` steps on :func:`dropsim.rollout`, optionally in
+  chunks of ``chunk`` steps. Every call is the same compiled rollout (an eager
+  rollout's step count is a loop bound: one executable per config), and random
+  streams depend on ``state.step`` only, so any chunking gives the same state bit
+  for bit.
 * :class:`Renderer`: a state (or a height map) -> one uint8 frame, one tile per
   background of the scenario, the same rain.
 * :func:`run`: a scenario to a video, its final frame, raw maps and checkpoint,
@@ -18,11 +19,10 @@ Library code that ``dropsim run``, ``dropsim sweep`` and ``dropsim dataset`` sha
   ledger's masses, overflow counters) of a batch of states, as ``dropsim sweep``
   tabulates them.
 
-A run stops where it must (frames, checkpoints, the end) and advances between
-stops in chunks of the greatest common divisor of the stops' distances
-(:func:`chunk_for`): one compile per run, however the frames and checkpoints fall
-(a frame every 80 steps: chunks of 80; frames every 10 and checkpoints every 7:
-chunks of 1, one step per dispatch).
+A run stops where it must (frames, checkpoints, the end) and advances from one
+stop to the next in one rollout: one compile per run and one dispatch per stop,
+however the frames and checkpoints fall (frames every 10 steps and checkpoints
+every 7: rollouts of 7, 3, 4, 6, 1, ... steps, all one executable).
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ import functools
 import math
 import os
 import pathlib
-from typing import Callable, Iterable
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -75,9 +75,8 @@ def advance(config: SimConfig, params: Params, state: State, num_steps: int,
     config, params, state: as for :func:`dropsim.rollout`.
     num_steps: a Python int >= 0.
     chunk: steps per rollout (default: all of them in one). ``num_steps // chunk``
-      rollouts of ``chunk`` steps, then one of the remainder: calls with the same
-      ``chunk`` share one executable whatever ``num_steps`` is (when ``chunk``
-      divides it).
+      rollouts of ``chunk`` steps, then one of the remainder, all one executable
+      (the count is traced); smaller chunks only return to Python more often.
 
   Returns:
     The state after ``num_steps`` steps; equal bit for bit to one rollout of
@@ -95,15 +94,6 @@ def advance(config: SimConfig, params: Params, state: State, num_steps: int,
   if rest:
     state, _ = rollout(config, params, state, rest)
   return state
-
-
-def chunk_for(start: int, stops: Iterable[int]) -> int:
-  """The longest chunk that lands on every stop from ``start``: the gcd of the
-  distances (1 if there are none)."""
-  g = 0
-  for s in stops:
-    g = math.gcd(g, int(s) - int(start))
-  return max(g, 1)
 
 
 # Measurements ----------------------------------------------------------------------
@@ -351,7 +341,6 @@ def run(cfg: _config.Config, out_dir, *, name: str = "rain", resume=None,
   if announce is not None:
     announce()
   stops, frame_steps = schedule(sc, start, checkpoint_every)
-  chunk = chunk_for(start, stops)
   total_frames = sum(1 for s in frame_steps if s >= start)
   report = progress or (lambda event: None)
   paths = {}
@@ -365,7 +354,8 @@ def run(cfg: _config.Config, out_dir, *, name: str = "rain", resume=None,
   except media.MissingExtraError as e:
     raise SessionError(str(e)) from None
   with writer:
-    # The host writes frame k while the device computes chunk k + 1 (async dispatch).
+    # The host writes frame k while the device computes the steps to stop k + 1 (async
+    # dispatch).
     # A fresh start's drops are not in H until the first step stamps them: its first
     # frame shows them stamped where they are (pipeline.stamped_height).
     first = (None if start not in frame_steps else
@@ -373,7 +363,7 @@ def run(cfg: _config.Config, out_dir, *, name: str = "rain", resume=None,
              else renderer(state))
     pending = (start, first, live_count(state))
     for stop in stops:
-      state = advance(cfg.sim, cfg.params, state, stop - int(pending[0]), chunk)
+      state = advance(cfg.sim, cfg.params, state, stop - int(pending[0]))
       nxt = (stop, renderer(state) if stop in frame_steps else None, live_count(state))
       if pending[1] is not None:
         frame = np.asarray(pending[1])

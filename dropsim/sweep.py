@@ -482,14 +482,14 @@ def _batches(experiment: Experiment, panes: Sequence[Pane], devices: int):
   return out
 
 
-def _chunk(experiment: Experiment) -> int:
-  """Steps per rollout: metrics_every when it divides steps (else their gcd), or
-  the largest divisor of steps at most a tenth of it (progress ~10 times a batch)."""
+def _stops(experiment: Experiment) -> list[int]:
+  """Where a batch's rollouts stop: every ``metrics_every`` steps and at the end, or
+  (no time series) about ten times a batch, for progress. Each stop is reached by
+  one rollout from the last; an eager rollout's step count is a loop bound, so all
+  of them are one executable however uneven the distances."""
   steps = experiment.steps
-  if experiment.metrics_every:
-    return math.gcd(experiment.metrics_every, steps)
-  cap = max(1, math.ceil(steps / 10))
-  return max(d for d in range(1, cap + 1) if steps % d == 0)
+  every = experiment.metrics_every or max(1, math.ceil(steps / 10))
+  return sorted(set(range(every, steps, every)) | {steps}) if steps else []
 
 
 def _stack(states: Sequence[State]) -> State:
@@ -594,7 +594,7 @@ def run(experiment: Experiment, out_dir, *,
   devices = jax.device_count()
   mesh = ensemble_mesh() if devices > 1 else None
   batches = _batches(experiment, panes, devices)
-  chunk = _chunk(experiment)
+  stops = _stops(experiment)
   every = experiment.metrics_every
   renderers = _Renderers()
   report = progress or (lambda e: None)
@@ -627,14 +627,15 @@ def run(experiment: Experiment, out_dir, *,
       record(0)
     report(event(b, 0))
     at = 0
-    while at < steps:
+    for stop in stops:
       if mesh is not None:
-        states, _ = sharded_rollout(sim, params, states, chunk, mesh=mesh,
+        states, _ = sharded_rollout(sim, params, states, stop - at, mesh=mesh,
                                     method=experiment.method)
       else:
-        states, _ = ensemble_rollout(sim, params, states, chunk, method=experiment.method)
-      at += chunk
-      if every and (at % every == 0 or at == steps):
+        states, _ = ensemble_rollout(sim, params, states, stop - at,
+                                     method=experiment.method)
+      at = stop
+      if every:
         record(at)
       else:
         jax.block_until_ready(states.step)

@@ -1,7 +1,8 @@
-"""dropsim.session, the driver under dropsim run / sweep / dataset: chunking on
+"""dropsim.session, the driver under dropsim run / sweep / dataset: advancing on
 rollout, progress reports, metrics of the final state."""
 
 import chex
+import jax
 import pytest
 
 import dropsim
@@ -13,12 +14,20 @@ CFG = C.load(None, {"sim": {"height": 32, "width": 32, "capacity": 32},
                     "scenario": {"steps": 20, "every": 5, "format": "png", "seed": 3}})
 
 
-def test_chunk_is_the_gcd_of_the_distances_to_the_stops():
-  assert session.chunk_for(0, range(80, 6001, 80)) == 80  # the default run: frames every 80
-  assert session.chunk_for(0, [7, 10, 14, 20, 21, 28, 30]) == 1  # frames 10, checkpoints 7
-  assert session.chunk_for(20, [30, 40]) == 10  # resumed at 20
-  assert session.chunk_for(0, [12, 18]) == 6
-  assert session.chunk_for(5, []) == 1
+def test_uneven_stops_advance_on_one_executable_to_the_straight_runs_bits():
+  """Frames every 10 steps and checkpoints every 7 stop a run at 7, 10, 14 and 20:
+  rollouts of 7, 3, 4 and 6 steps, one executable (before, such a run went one step
+  per dispatch, the gcd of the distances), the bits of one rollout of 20."""
+  from test_eager import CountCompiles
+  state = session.initial_state(CFG)
+  whole, _ = dropsim.rollout(CFG.sim, CFG.params, state, 20)
+  s = session.advance(CFG.sim, CFG.params, state, 7)
+  with CountCompiles() as compiles:
+    for distance in (3, 4, 6):
+      s = session.advance(CFG.sim, CFG.params, s, distance)
+    jax.block_until_ready(s)
+  assert compiles.count == 0
+  chex.assert_trees_all_equal(s, whole)
 
 
 def test_advance_in_chunks_equals_one_rollout_bit_for_bit():
