@@ -9,9 +9,10 @@ Each revision (a git revision, or ``.`` for the working tree) is exported with
 imports rewritten), so that all of them load side by side. Each builds its own
 ``steady_scene`` (the ``step.py`` scene) with its own code, compiles a jitted
 ``fori_loop`` of 20 steps from it, and the rounds call every revision once in
-turn: all see the same phases of this machine, which drifts by up to 2x within
-minutes (separate processes disagreed by up to 15 % at the same code). Prints the
-median, q25 and min ms per step of each and its ratio to the first.
+turn, each round starting at the next one (so each takes every place alike): all
+see the same phases of this machine, which drifts by up to 2x within minutes
+(separate processes disagreed by up to 15 % at the same code). Prints the median,
+q25 and min ms per step of each and its ratio to the first.
 """
 
 from __future__ import annotations
@@ -100,8 +101,14 @@ def main(argv=None):
           f"{int(mod.live_count(s0))} drops, capacity {cfg.capacity}", flush=True)
     runs[rev] = (f, p, s0)
   times = {rev: [] for rev in runs}
-  for _ in range(a.rounds):
-    for rev, (f, p, s0) in runs.items():
+  order = list(runs)
+  for r in range(a.rounds):
+    # Each round starts at the next revision, so every one takes every place in the
+    # round equally often: in a fixed order the last of three identical revisions
+    # measured ~5 % slower (a89ddfe 2b851c4 HEAD, the same step: 1.000 / 0.992 / 1.050 x).
+    k = r % len(order)
+    for rev in order[k:] + order[:k]:
+      f, p, s0 = runs[rev]
       t = time.perf_counter()
       jax.block_until_ready(f(p, s0))
       times[rev].append((time.perf_counter() - t) / a.steps * 1e3)
