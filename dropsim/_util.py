@@ -7,6 +7,7 @@ import operator
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from dropsim import xla_cpu
 
@@ -232,6 +233,16 @@ def is_traced(tree) -> bool:
   """Whether any leaf of ``tree`` is a tracer (the call is inside a user's ``jit``,
   ``vmap``, ``grad`` or ``scan``)."""
   return any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(tree))
+
+
+def eager_count(num_steps: int, observe, inputs):
+  """A rollout's step count as an int32 loop bound (np.int32) where it can be one:
+  called eagerly (no tracer in ``inputs``), without ``observe`` (whose stacked
+  observations need the count static) and below 2**31. Else None: the static scan.
+  ``num_steps``: from :func:`static_steps`."""
+  if observe is None and num_steps < 2**31 and not is_traced(inputs):
+    return np.int32(num_steps)
+  return None
 
 
 # Static callables ------------------------------------------------------------------

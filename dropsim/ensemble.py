@@ -45,7 +45,6 @@ from typing import Any, Callable, Sequence
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from dropsim import _util
@@ -213,9 +212,9 @@ def ensemble_rollout(config: SimConfig, params: Params, states: State, num_steps
   method = resolve_method(method)
   batch_size(states)
   num_steps = _util.static_steps("ensemble_rollout", num_steps)
-  if observe is None and num_steps < 2**31 and not _util.is_traced((params, states)):
-    return _ensemble_steps(config, params, states, np.int32(num_steps), method,
-                           batch_chunk), None
+  count = _util.eager_count(num_steps, observe, (params, states))
+  if count is not None:
+    return _ensemble_steps(config, params, states, count, method, batch_chunk), None
   return _ensemble_rollout(config, params, states, num_steps,
                            None if observe is None else _util.StaticCallable(observe),
                            method, batch_chunk)
@@ -357,9 +356,10 @@ def sharded_rollout(config: SimConfig, params: Params, states: State, num_steps:
   states = shard_ensemble(states, mesh, axis)
   method = resolve_method(method, _mesh_size(mesh, axis), mesh.devices.flat[0].platform)
   num_steps = _util.static_steps("sharded_rollout", num_steps)
-  if observe is None and num_steps < 2**31 and not _util.is_traced((params, states)):
-    fn = _sharded_rollout_fn(config, None, None, mesh, axis, method, batch_chunk)
-    return fn(params, states, np.int32(num_steps)), None
+  count = _util.eager_count(num_steps, observe, (params, states))
+  if count is not None:
+    return _sharded_rollout_fn(config, None, None, mesh, axis, method,
+                               batch_chunk)(params, states, count), None
   observe = None if observe is None else _util.StaticCallable(observe)
   return _sharded_rollout_fn(config, num_steps, observe, mesh, axis, method,
                              batch_chunk)(params, states)

@@ -13,7 +13,6 @@ import functools
 from typing import Any, Callable
 
 import jax
-import numpy as np
 
 from dropsim import _util
 from dropsim.stages import PIPELINE
@@ -70,8 +69,9 @@ def rollout(config: SimConfig, params: Params, state: State, num_steps: int,
   """
   num_steps = _util.static_steps("rollout", num_steps)
   _refuse_ignored_wind(config, params)
-  if observe is None and num_steps < 2**31 and not _util.is_traced((params, state)):
-    return _eager_steps(config, params, state, np.int32(num_steps)), None
+  count = _util.eager_count(num_steps, observe, (params, state))
+  if count is not None:
+    return _eager_steps(config, params, state, count), None
   return _rollout(config, params, state, num_steps,
                   None if observe is None else _util.StaticCallable(observe))
 

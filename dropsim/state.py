@@ -240,7 +240,7 @@ def add_drops(config: SimConfig, state: State, positions, masses,
       raise ValueError(f"add_drops: velocities must have shape {positions.shape}, "
                        f"got {velocities.shape}")
   arrays = (positions, masses, velocities)
-  if not any(isinstance(a, jax.core.Tracer) for a in arrays):
+  if not _util.is_traced(arrays):
     host = [None if a is None else np.asarray(a) for a in arrays]
     quoted = [None if g is None else (np.asarray(g, np.float64)
                                       if not isinstance(g, jax.Array) else h)
