@@ -223,11 +223,17 @@ def add_drops(config: SimConfig, state: State, positions, masses,
       positive masses booked in ``ledger.added`` and ``ledger.rejected``; the
       state stays finite.
 
-  Jitted where it is defined (one compile per config and drop count); n is static.
+  Jitted where it is defined: one compile per config and bucket of drop counts
+  (powers of two from ``DROP_BUCKET``: the drops are padded with requests that
+  want no slot), so an eager loop that adds a few drops at a time reuses one
+  executable.
   """
   given = (positions, masses, velocities)
-  positions = jnp.asarray(positions, jnp.float32)
-  masses = jnp.asarray(masses, jnp.float32)
+  # Concrete drops are checked, converted and padded on the host (no program per
+  # drop count for that); traced ones in the caller's trace.
+  xp = jnp if _util.is_traced(given) else np
+  positions = xp.asarray(positions, xp.float32)
+  masses = xp.asarray(masses, xp.float32)
   if positions.ndim != 2 or positions.shape[-1] != 2:
     raise ValueError(f"add_drops: positions must have shape (n, 2), got "
                      f"{positions.shape}")
@@ -235,30 +241,43 @@ def add_drops(config: SimConfig, state: State, positions, masses,
     raise ValueError(f"add_drops: masses must have shape ({positions.shape[0]},) to "
                      f"match positions, got {masses.shape}")
   if velocities is not None:
-    velocities = jnp.asarray(velocities, jnp.float32)
+    velocities = xp.asarray(velocities, xp.float32)
     if velocities.shape != positions.shape:
       raise ValueError(f"add_drops: velocities must have shape {positions.shape}, "
                        f"got {velocities.shape}")
   arrays = (positions, masses, velocities)
-  if not _util.is_traced(arrays):
-    host = [None if a is None else np.asarray(a) for a in arrays]
+  if xp is np:
     quoted = [None if g is None else (np.asarray(g, np.float64)
                                       if not isinstance(g, jax.Array) else h)
-              for g, h in zip(given, host)]
-    _refuse_first_bad_drop(config, *host, quoted)
-  return _add_drops(config, state, positions, masses, velocities)
+              for g, h in zip(given, arrays)]
+    _refuse_first_bad_drop(config, *arrays, quoted)
+  n, b = positions.shape[0], drop_bucket(positions.shape[0])
+  pad = lambda a: None if a is None else xp.pad(a, [(0, b - n)] + [(0, 0)] * (a.ndim - 1))
+  return _add_drops(config, state, np.arange(b) < n, *map(pad, arrays))
+
+
+DROP_BUCKET = 8
+
+
+def drop_bucket(n: int) -> int:
+  """The padded length of ``n`` drops in ``add_drops``: the next power of two, at
+  least ``DROP_BUCKET``."""
+  return max(DROP_BUCKET, 1 << max(n - 1, 0).bit_length())
 
 
 @functools.partial(jax.jit, static_argnums=0, inline=True)
-def _add_drops(config: SimConfig, state: State, positions, masses, velocities) -> State:
-  """add_drops after its checks: bad drops are refused and booked, never written."""
-  valid = _valid_drops(config, positions, masses, velocities)
+def _add_drops(config: SimConfig, state: State, real, positions, masses,
+               velocities) -> State:
+  """add_drops after its checks, on drops padded to a bucket (``real``: (b,) bool,
+  the given ones): bad drops are refused and booked, never written; padding is
+  neither."""
+  valid = real & _valid_drops(config, positions, masses, velocities)
   particles, next_id, granted = spawn_particles(
       state.particles, state.next_id, valid, positions, masses, velocities)
   # A refused drop's mass is booked where it is a mass at all (finite, > 0).
-  bookable = jnp.isfinite(masses) & (masses > 0)
+  bookable = real & jnp.isfinite(masses) & (masses > 0)
   booked = jnp.where(bookable, masses, 0.0)
-  rejected = ~valid
+  rejected = real & ~valid
   ledger = book(state.ledger, added=jnp.sum(booked),
                 refused=jnp.sum(jnp.where(valid & ~granted, booked, 0.0)),
                 rejected=jnp.sum(jnp.where(rejected, booked, 0.0)))

@@ -159,7 +159,9 @@ def test_other_entry_points_compile_once_when_called_eagerly():
       # recompiled on every eager call before (a scan traced anew each time):
       lambda i: dropsim.ensemble_rollout(CONFIG, PARAMS, members, 1, lambda s: s.step),
       lambda i: dropsim.init(CONFIG, PARAMS, jax.random.key(i)),
-      lambda i: dropsim.add_drops(CONFIG, state, [[10.0 + i, 20.0]], [1e-5]),
+      # 1, 2, 3 and 4 drops: one bucket of counts (padded to 8), one executable.
+      lambda i: dropsim.add_drops(CONFIG, state, [[10.0 + j, 20.0] for j in range(i + 1)],
+                                  [1e-5] * (i + 1)),
       lambda i: dropsim.render(CONFIG, height * (1 + i)),
       lambda i: sys.modules["dropsim.render"].render_uint8(CONFIG, height * (1 + i)),
       lambda i: dropsim.normal_map(CONFIG, height * (1 + i)),
