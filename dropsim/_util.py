@@ -177,6 +177,29 @@ def random_words(key: jax.Array, shape: tuple[int, ...]) -> jax.Array:
   return computed_once(b1 ^ b2)
 
 
+def uniform(key: jax.Array, shape: tuple[int, ...], minval: float = 0.0,
+            maxval: float = 1.0) -> jax.Array:
+  """``jax.random.uniform(key, shape, float32, minval, maxval)`` bit for bit, from
+  :func:`random_words`: the same 23 mantissa bits, shift, scale and clamp as jax's
+  ``_uniform``. For raw threefry keys the words come from the unrolled cipher:
+  jax's own lowering compiled to four ~0.3 s LLVM kernels in ``init`` (the
+  ``xla_cpu`` ``unrolled_threefry`` workaround; off, jax's ``bits``)."""
+  words = random_words(key, shape)
+  one = jnp.uint32(0x3F800000)  # the bits of 1.0f: exponent 0, the words' top 23 bits
+  floats = jax.lax.bitcast_convert_type((words >> jnp.uint32(32 - 23)) | one,
+                                        jnp.float32) - jnp.float32(1.0)
+  lo, hi = jnp.float32(minval), jnp.float32(maxval)
+  return jnp.maximum(lo, floats * (hi - lo) + lo)
+
+
+def normal(key: jax.Array, shape: tuple[int, ...]) -> jax.Array:
+  """``jax.random.normal(key, shape, float32)`` bit for bit: sqrt(2) erfinv(u), u
+  from :func:`uniform` on [nextafter(-1, 0), 1), as jax's ``_normal_real``."""
+  lo = float(np.nextafter(np.float32(-1.0), np.float32(0.0)))
+  u = uniform(key, shape, lo, 1.0)
+  return jnp.float32(np.sqrt(2.0)) * jax.lax.erf_inv(u)
+
+
 def computed_once(x: jax.Array) -> jax.Array:
   """``x``, unchanged, but computed into a buffer of its own by XLA.
 

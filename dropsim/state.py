@@ -51,12 +51,13 @@ def affinity_map(config: SimConfig, params: Params, key: jax.Array) -> jax.Array
   uniform (random Fourier features, Rahimi & Recht 2007), drawn from
   ``fold_in(key, AFFINITY + 1)``: elementwise work only, so ``init`` under ``vmap``
   gives the same maps bit for bit (a batched FFT or matmul does not). ``key`` is raw
-  uint32 key data.
+  uint32 key data. The draws are ``jax.random.uniform`` and ``normal`` bit for bit,
+  through dropsim's unrolled threefry (``_util.uniform``, ``_util.normal``).
   """
   shape = (config.height, config.width)
-  white = jax.random.uniform(jax.random.fold_in(key, _util.AFFINITY), shape, jnp.float32)
+  white = _util.uniform(_util.fold_in(key, _util.AFFINITY), shape)
   k = AFFINITY_FEATURES
-  draws = jax.random.normal(jax.random.fold_in(key, _util.AFFINITY + 1), (3, k), jnp.float32)
+  draws = _util.normal(_util.fold_in(key, _util.AFFINITY + 1), (3, k))
   length = jnp.maximum(params.affinity_correlation / config.cell_size, 1e-6)  # cells
   wx, wy = draws[0] * (math.sqrt(2.0) / length), draws[1] * (math.sqrt(2.0) / length)
   phase = 2.0 * math.pi * jax.scipy.stats.norm.cdf(draws[2])  # uniform in [0, 2 pi)

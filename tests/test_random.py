@@ -33,6 +33,22 @@ def test_random_words_are_jax_random_bits(shape):
   np.testing.assert_array_equal(jitted(key, shape), want)
 
 
+@pytest.mark.parametrize("shape", [(1,), (5, 8), (3, 64), (48, 40)])
+def test_uniform_and_normal_are_jax_randoms(shape):
+  """init's affinity draws (``_util.uniform``, ``_util.normal``) are jax.random's,
+  bit for bit, over many keys: a seeded pane's affinity map is defined by them."""
+  view = lambda x: np.asarray(x).view(np.uint32)
+  for seed in range(8):
+    key = jax.random.key_data(jax.random.key(seed))
+    np.testing.assert_array_equal(view(_util.uniform(key, shape)),
+                                  view(jax.random.uniform(key, shape, jnp.float32)))
+    np.testing.assert_array_equal(view(_util.normal(key, shape)),
+                                  view(jax.random.normal(key, shape, jnp.float32)))
+  got = jax.jit(_util.uniform, static_argnums=(1, 2, 3))(key, shape, -2.0, 3.0)
+  np.testing.assert_array_equal(view(got), view(jax.random.uniform(key, shape, jnp.float32,
+                                                                   -2.0, 3.0)))
+
+
 def test_batched_keys_under_vmap():
   keys = jax.random.key_data(jax.random.split(jax.random.key(3), 4))
   got = jax.vmap(lambda k: _util.random_words(_util.stage_key(k, 5, 1), (9,)))(keys)
