@@ -12,7 +12,11 @@ so a GPU run can measure without them:
   jax lowers its threefry primitive on CPU to a rolled 5-trip while loop (short
   compiles); each loop cost ~0.1 ms per call on these CPUs, and with 4 random
   stages that was ~10 % of a step. Written out in jnp ops (``dropsim._util``), the
-  20 rounds fuse into their consumer. Off: ``jax.random.fold_in`` / ``bits``.
+  20 rounds fuse into their consumer. ``init``'s affinity draws go the same way
+  (``_util.uniform``, ``_util.normal``: jax's conversions of the words): through
+  ``jax.random.uniform`` and ``normal`` they were four ~0.3 s LLVM kernels, and the
+  48x40 ``init`` compiled in 0.91-1.07 s with 39 kernels against 0.72-0.73 s with
+  21. Off: ``jax.random.fold_in`` / ``bits``.
 ``computed_once``
   XLA:CPU fused the 20 threefry rounds behind a random word into every consumer
   element, once per digit and per term of a cumsum in ``assign_drop_shapes``
