@@ -151,12 +151,13 @@ def spawn_particles(particles: Particles, next_id: jax.Array, want: jax.Array,
   return particles, next_id + jnp.sum(granted, dtype=jnp.int32), granted
 
 
-def _valid_drops(config: SimConfig, positions, masses, velocities):
+def _valid_drops(width, height, positions, masses, velocities):
   """(n,) bool: the drops ``add_drops`` admits (the rows of ``ranges.DROP``, and
-  positions on the pane); works on NumPy and JAX arrays alike."""
+  positions on a pane of ``width`` x ``height`` cells: ints, or float32 arrays);
+  works on NumPy and JAX arrays alike."""
   xp = jnp if any(isinstance(a, jax.Array) for a in (positions, masses, velocities)) else np
-  ok = _in_range(xp, positions[:, 0], ranges.pane_range(config.width))
-  ok = ok & _in_range(xp, positions[:, 1], ranges.pane_range(config.height))
+  ok = _in_range(xp, positions[:, 0], ranges.pane_range(width))
+  ok = ok & _in_range(xp, positions[:, 1], ranges.pane_range(height))
   ok = ok & _in_range(xp, masses, ranges.DROP["mass"])
   if velocities is not None:
     ok = ok & xp.all(xp.isfinite(velocities), axis=-1)
@@ -178,7 +179,7 @@ def _refuse_first_bad_drop(config: SimConfig, positions, masses, velocities, giv
   positions, masses, velocities: the float32 NumPy values; given: the caller's
   values as float64 NumPy arrays (what the message quotes), same shapes.
   """
-  ok = _valid_drops(config, positions, masses, velocities)
+  ok = _valid_drops(config.width, config.height, positions, masses, velocities)
   if ok.all():
     return
   i = int(np.argmin(ok))
@@ -224,10 +225,10 @@ def add_drops(config: SimConfig, state: State, positions, masses,
       positive masses booked in ``ledger.added`` and ``ledger.rejected``; the
       state stays finite.
 
-  Jitted where it is defined: one compile per config and bucket of drop counts
+  Jitted where it is defined: one compile per capacity and bucket of drop counts
   (powers of two from ``DROP_BUCKET``: the drops are padded with requests that
-  want no slot), so an eager loop that adds a few drops at a time reuses one
-  executable.
+  want no slot; the pane's size is an argument), so an eager loop that adds a few
+  drops at a time reuses one executable, as do panes of other sizes.
   """
   given = (positions, masses, velocities)
   # Concrete drops are checked, converted and padded on the host (no program per
@@ -254,7 +255,13 @@ def add_drops(config: SimConfig, state: State, positions, masses,
     _refuse_first_bad_drop(config, *arrays, quoted)
   n, b = positions.shape[0], drop_bucket(positions.shape[0])
   pad = lambda a: None if a is None else xp.pad(a, [(0, b - n)] + [(0, 0)] * (a.ndim - 1))
-  return _add_drops(config, state, np.arange(b) < n, *map(pad, arrays))
+  # The pane's size is an argument, not part of the program: every config with the
+  # same capacity (and hemispheres) shares the executable.
+  pane = np.array([config.width, config.height], np.float32)
+  particles, next_id, ledger, stats = _add_drops(
+      pane, state.particles, state.next_id, state.ledger, state.stats, np.arange(b) < n,
+      *map(pad, arrays))
+  return state.replace(particles=particles, next_id=next_id, ledger=ledger, stats=stats)
 
 
 DROP_BUCKET = 8
@@ -266,25 +273,26 @@ def drop_bucket(n: int) -> int:
   return max(DROP_BUCKET, 1 << max(n - 1, 0).bit_length())
 
 
-@functools.partial(jax.jit, static_argnums=0, inline=True)
-def _add_drops(config: SimConfig, state: State, real, positions, masses,
-               velocities) -> State:
+@functools.partial(jax.jit, inline=True)
+def _add_drops(pane, particles, next_id, ledger, stats, real, positions, masses,
+               velocities):
   """add_drops after its checks, on drops padded to a bucket (``real``: (b,) bool,
-  the given ones): bad drops are refused and booked, never written; padding is
-  neither."""
-  valid = real & _valid_drops(config, positions, masses, velocities)
-  particles, next_id, granted = spawn_particles(
-      state.particles, state.next_id, valid, positions, masses, velocities)
+  the given ones) for a pane of ``pane`` = (width, height) cells: bad drops are
+  refused and booked, never written; padding is neither. Returns the particles,
+  next_id, ledger and stats."""
+  valid = real & _valid_drops(pane[0], pane[1], positions, masses, velocities)
+  particles, new_next_id, granted = spawn_particles(
+      particles, next_id, valid, positions, masses, velocities)
   # A refused drop's mass is booked where it is a mass at all (finite, > 0).
   bookable = real & jnp.isfinite(masses) & (masses > 0)
   booked = jnp.where(bookable, masses, 0.0)
   rejected = real & ~valid
-  ledger = book(state.ledger, added=jnp.sum(booked),
+  ledger = book(ledger, added=jnp.sum(booked),
                 refused=jnp.sum(jnp.where(valid & ~granted, booked, 0.0)),
                 rejected=jnp.sum(jnp.where(rejected, booked, 0.0)))
-  stats = state.stats.replace(drops_rejected=state.stats.drops_rejected
-                              + jnp.sum(rejected, dtype=jnp.int32))
-  return state.replace(particles=particles, next_id=next_id, ledger=ledger, stats=stats)
+  stats = stats.replace(drops_rejected=stats.drops_rejected
+                        + jnp.sum(rejected, dtype=jnp.int32))
+  return particles, new_next_id, ledger, stats
 
 
 # The ledger ----------------------------------------------------------------------

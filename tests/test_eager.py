@@ -175,6 +175,21 @@ def test_other_entry_points_compile_once_when_called_eagerly():
         jax.block_until_ready(call(i))
     assert compiles.count == 0, f"call {calls.index(call)} compiled again"
   # (The others ran op by op before: slow, but each primitive compiled once.)
+  # add_drops on a pane of another size and the same capacity: the same executable
+  # (the pane's size is an argument). x = 100 is off the 96-cell pane, on the wider.
+  wide = dropsim.SimConfig(height=40, width=120, capacity=CONFIG.capacity)
+  pane = jax.block_until_ready(dropsim.init(wide, PARAMS, jax.random.key(4)))
+  with pytest.raises(ValueError, match="drop 0 has x = 100.0"):
+    dropsim.add_drops(CONFIG, state, [[100.0, 20.0]], [1e-5])
+  with CountCompiles() as compiles:
+    added = jax.block_until_ready(dropsim.add_drops(wide, pane, [[100.0, 20.0]], [1e-5]))
+  assert compiles.count == 0, f"{compiles.count} compiles for add_drops on another pane"
+  assert int(dropsim.live_count(added)) == 1
+  # Under jit the pane's size still decides: off the 96-cell pane, refused.
+  refused = jax.jit(lambda s, x, m: dropsim.add_drops(CONFIG, s, x, m))(
+      state, jnp.array([[100.0, 20.0]]), jnp.array([1e-5]))
+  assert int(dropsim.live_count(refused)) == int(dropsim.live_count(state))
+  assert int(refused.stats.drops_rejected) == int(state.stats.drops_rejected) + 1
 
 
 def _leaves_equal(a, b) -> bool:
