@@ -182,7 +182,7 @@ def uniform(key: jax.Array, shape: tuple[int, ...], minval: float = 0.0,
   """``jax.random.uniform(key, shape, float32, minval, maxval)`` bit for bit, from
   :func:`random_words`: the same 23 mantissa bits, shift, scale and clamp as jax's
   ``_uniform``. For raw threefry keys the words come from the unrolled cipher:
-  jax's own lowering compiled to four ~0.3 s LLVM kernels in ``init`` (the
+  jax's own lowering compiled to four LLVM kernels of 0.28-0.39 s in ``init`` (the
   ``xla_cpu`` ``unrolled_threefry`` workaround; off, jax's ``bits``)."""
   words = random_words(key, shape)
   one = jnp.uint32(0x3F800000)  # the bits of 1.0f: exponent 0, the words' top 23 bits

@@ -14,9 +14,10 @@ so a GPU run can measure without them:
   stages that was ~10 % of a step. Written out in jnp ops (``dropsim._util``), the
   20 rounds fuse into their consumer. ``init``'s affinity draws go the same way
   (``_util.uniform``, ``_util.normal``: jax's conversions of the words): through
-  ``jax.random.uniform`` and ``normal`` they were four ~0.3 s LLVM kernels, and the
-  48x40 ``init`` compiled in 0.91-1.07 s with 39 kernels against 0.72-0.73 s with
-  21. Off: ``jax.random.fold_in`` / ``bits``.
+  ``jax.random.uniform`` and ``normal`` they were four LLVM kernels of 0.28-0.39 s
+  each (timed with tests beside), and the 48x40 ``init`` compiled in 0.91-1.07 s
+  with 39 kernels against 0.72-0.73 s with 21. Off: ``jax.random.fold_in`` /
+  ``bits``.
 ``computed_once``
   XLA:CPU fused the 20 threefry rounds behind a random word into every consumer
   element, once per digit and per term of a cumsum in ``assign_drop_shapes``
