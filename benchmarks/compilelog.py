@@ -39,8 +39,7 @@ _out = None
 
 def _install():
   global _out
-  from jax._src import compiler
-  from jax._src.interpreters import pxla
+  from jax._src import compiler  # pxla calls compiler.compile_or_get_cached: one patch
   folder = os.environ.get("COMPILELOG_DIR", "compilelog")
   os.makedirs(folder, exist_ok=True)
   _out = open(os.path.join(folder, f"log-{os.getpid()}.jsonl"), "a")
@@ -60,7 +59,6 @@ def _install():
     return result
 
   compiler.compile_or_get_cached = logged
-  pxla.compiler.compile_or_get_cached = logged
 
 
 def pytest_configure(config):
