@@ -49,14 +49,19 @@ so a GPU run can measure without them:
   a step at 96^2, capacity 64 (``benchmarks/README.md``, "Third round"). Exact
   (integers). Off: ``jnp.cumsum`` and ``jnp.nonzero``.
 
-``unpadded_stencils``
-  Erosion's boundary test (§5.2) read shifted bool masks of a padded map and a
-  1x3 max reduce-window. XLA:CPU emits a ``pad`` fused into its consumer cell by
-  cell, with a branch per cell; ``dropsim.stages.smoothing.sum3`` counts the dry
-  neighbours in float32 as the interior sums and the two edge rows (columns) put
-  together with a ``concatenate``: the 500^2 step 1.31 -> 1.24 ms (in-process
-  interleaved A/B, ``benchmarks/README.md``, "Fourth round"). Exact. Off: the
-  same sums as slices of ``jnp.pad``.
+``dry_mask_once``
+  Erosion's boundary test (§5.2) asks whether any 4-neighbour of a wet cell is
+  dry. It read float32 counts of dry neighbours, summed along each axis as the
+  interior sums and the two edge rows (columns) put together with a
+  ``concatenate``: three passes over the grid, two of them written in float32
+  (that form had replaced bool masks of a ``jnp.pad`` and a 1x3 max
+  reduce-window, the 500^2 step 1.31 -> 1.24 ms). Now the padded bool mask of dry
+  cells is written once (``_util.computed_once``: one byte a cell) and the test
+  reads its four taps in the erosion pass itself: the step 0.91 x at 500^2 and
+  0.92 x at 1000^2 (``benchmarks/ab_commits.py``, interleaved in one process;
+  ``benchmarks/README.md``, "Tenth round"). Fused instead, XLA:CPU evaluates the
+  pad inside the test, a branch per tap. Exact (the same truth values). Off: the
+  same four taps of the pad, fused.
 
 ``dynamic_pad``
   Smoothing's drained, signed map (§5.2) was padded with ``jnp.pad``. XLA fused
@@ -109,7 +114,7 @@ class Workarounds:
   one_trip_loops: bool = True
   own_kernel: bool = True
   blocked_prefix_sums: bool = True
-  unpadded_stencils: bool = True
+  dry_mask_once: bool = True
   dynamic_pad: bool = True
   dry_tiles: bool = True
 
@@ -128,7 +133,7 @@ ACTIVE = _from_environment()
 def configure(**flags: bool) -> Workarounds:
   """Sets workarounds by name (``unrolled_threefry``, ``computed_once``,
   ``one_trip_loops``, ``own_kernel``, ``blocked_prefix_sums``,
-  ``unpadded_stencils``, ``dynamic_pad``, ``dry_tiles``) and
+  ``dry_mask_once``, ``dynamic_pad``, ``dry_tiles``) and
   clears jax's caches so that the next calls retrace.
   Returns the settings before the change (pass them back to restore)."""
   names = {f.name for f in dataclasses.fields(Workarounds)}

@@ -650,6 +650,46 @@ def test_boundary_cells_by_hand():
   np.testing.assert_array_equal(got, want)
 
 
+@pytest.mark.parametrize("once", [True, False])
+@pytest.mark.parametrize("wrap_x, wrap_y", [(False, False), (True, False), (False, True),
+                                            (True, True)])
+def test_boundary_cells_read_across_a_seam_with_either_switch(wrap_x, wrap_y, once):
+  """A wrapped axis has no edge: its neighbour beyond is the cell across the seam;
+  an unwrapped one's is dry. The same cells with ``xla_cpu``'s ``dry_mask_once``
+  on or off. The expectation: a dry-neighbour test written with np.roll and edges
+  set by hand."""
+  from dropsim import xla_cpu
+  import dataclasses
+  rng = np.random.default_rng(3)
+  h = np.where(rng.uniform(size=(9, 7)) < 0.7, rng.uniform(0.1, 1, (9, 7)), 0.0)
+  h[:, 0] = h[:, -1] = 0.5  # wet along both x edges: the seam decides them
+  h[0, :] = h[-1, :] = 0.7  # and along both y edges
+  h[-2, 1:-1] = 0.0
+  h[4, 3] = np.nan  # neither wet nor dry
+  dry = h <= 0
+  any_dry = np.zeros(h.shape, bool)
+  for axis, wraps in ((0, wrap_y), (1, wrap_x)):
+    for shift in (1, -1):
+      nb = np.roll(dry, shift, axis)
+      if not wraps:  # the row (column) rolled in from the far edge is beyond the pane
+        edge = [slice(None)] * 2
+        edge[axis] = 0 if shift == 1 else -1
+        nb[tuple(edge)] = True
+      any_dry |= nb
+  want = (h > 0) & any_dry
+  config = dropsim.SimConfig(height=9, width=7, capacity=4, wrap_x=wrap_x, wrap_y=wrap_y)
+  before = xla_cpu.configure(dry_mask_once=once)
+  try:
+    got = np.asarray(jax.jit(boundary_cells, static_argnums=1)(jnp.asarray(h, jnp.float32),
+                                                               config))
+  finally:
+    xla_cpu.configure(**dataclasses.asdict(before))
+  np.testing.assert_array_equal(got, want)
+  # The seam decides: unwrapped, every wet cell of an edge is a boundary cell;
+  # wrapped, some are not.
+  assert np.all(want[:, 0]) != wrap_x and np.all(want[0, :]) != wrap_y
+
+
 @pytest.mark.parametrize("diffusivity, weight", [(1.5e-5, 0.225), (1e-6 / 0.015, 1.0),
                                                  (1e-5 / 0.015, 1.0)])
 def test_smoothing_weight_is_3_D_dt_over_l2_at_most_1(params, diffusivity, weight):

@@ -54,7 +54,7 @@ def test_a_run_is_bit_identical_without_the_workarounds():
   assert int(state.stats.merges) > 0 and int(dropsim.live_count(state)) > 5
   before = xla_cpu.configure(unrolled_threefry=False, computed_once=False,
                              one_trip_loops=False, own_kernel=False,
-                             blocked_prefix_sums=False, unpadded_stencils=False,
+                             blocked_prefix_sums=False, dry_mask_once=False,
                              dynamic_pad=False, dry_tiles=False)
   try:
     assert not any(xla_cpu.settings().values())
@@ -77,8 +77,8 @@ def test_each_switch_changes_the_program():
   assert primitives({**on, "computed_once": False})["reduce_max"] < base["reduce_max"]
   # the particle rankings' cumsums (the float one over a drop's hemispheres stays)
   assert primitives({**on, "blocked_prefix_sums": False})["cumsum"] >= base["cumsum"] + 5
-  # erosion's boundary test: a pad per axis instead of edge rows
-  assert primitives({**on, "unpadded_stencils": False})["pad"] == base["pad"] + 2
+  # erosion's boundary test: the padded dry mask written once (a max over (mask, 0))
+  assert primitives({**on, "dry_mask_once": False})["reduce_max"] == base["reduce_max"] - 1
   # smoothing's padded map: a pad instead of an update of a zero grid
   off = primitives({**on, "dynamic_pad": False})
   assert (off["pad"], off["dynamic_update_slice"]) == (base["pad"] + 1,
@@ -100,27 +100,6 @@ def test_blocked_prefix_sums_equal_numpy_cumsum_and_nonzero(shape):
       want[:len(hits)] = hits
       got = _util.first_true(jax.numpy.asarray(mask), size, -7)
       np.testing.assert_array_equal(np.asarray(got), want)
-
-
-@pytest.mark.parametrize("unpadded", [True, False])
-@pytest.mark.parametrize("shape", [(3, 5), (7, 4)])
-def test_sum3_is_the_three_cell_sum_with_either_edge(shape, unpadded):
-  from dropsim.stages.smoothing import sum3
-  x = np.random.default_rng(shape[0]).random(shape).astype(np.float32)
-  before = xla_cpu.configure(unpadded_stencils=unpadded)
-  try:
-    for axis in (0, 1):
-      for wrap in (False, True):
-        if wrap:
-          want = np.roll(x, 1, axis) + x + np.roll(x, -1, axis)
-        else:
-          p = np.pad(x, [(1, 1) if a == axis else (0, 0) for a in range(2)],
-                     constant_values=2.5)
-          want = sum(np.take(p, np.arange(k, k + shape[axis]), axis) for k in range(3))
-        got = sum3(jax.numpy.asarray(x), axis, wrap, outside=2.5)
-        np.testing.assert_allclose(np.asarray(got), want, rtol=1e-6)
-  finally:
-    xla_cpu.configure(**dataclasses.asdict(before))
 
 
 def test_zero_pad1_is_a_zero_pad_and_stays_an_update_under_vmap():

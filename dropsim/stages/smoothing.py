@@ -31,8 +31,8 @@ Drainage (an addition, docs/paper.md, "Film drainage"): before smoothing, the fi
 (Jeffreys 1930), exactly in time: ``drain``.
 
 Periodic boundaries (``SimConfig.wrap_x``, ``wrap_y``): the 3x3 neighbourhoods and
-the boundary test read the cells across a wrapped seam (``dropsim.periodic.pad1``,
-``sum3``), so a trail that crosses the seam is smoothed and eroded as one.
+the boundary test read the cells across a wrapped seam (``dropsim.periodic.pad1``),
+so a trail that crosses the seam is smoothed and eroded as one.
 
 Volume is not conserved by these operators (§7.1); mass lives in the particles.
 """
@@ -42,37 +42,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from dropsim import periodic, xla_cpu
+from dropsim import _util, periodic, xla_cpu
 from dropsim.types import Params, SimConfig, State
-
-
-def sum3(x: jax.Array, axis: int, wrap: bool = False, outside: float = 0.0) -> jax.Array:
-  """Sums of three neighbouring cells along ``axis`` (0: rows, 1: columns), same
-  shape as ``x``: (x[i - 1] + x[i]) + x[i + 1], where the cell beyond an edge is
-  ``outside``, or the one across the seam if ``wrap`` (``dropsim.periodic``).
-
-  Written as the interior sums and the two edge rows (or columns) put together,
-  not as slices of a padded grid: XLA:CPU emits a ``pad`` fused into a stencil
-  cell by cell, a branch per cell (``dropsim.xla_cpu``: ``unpadded_stencils``;
-  the same sums, in the same order, with it off). Used by erosion's boundary
-  test.
-  """
-  n = x.shape[axis]
-  take = lambda a, b: jax.lax.slice_in_dim(x, a, b, axis=axis)
-  if not xla_cpu.ACTIVE.unpadded_stencils:
-    if wrap:
-      p = jnp.concatenate([take(n - 1, n), x, take(0, 1)], axis=axis)
-    else:
-      p = jnp.pad(x, [(1, 1) if a == axis else (0, 0) for a in range(x.ndim)],
-                  constant_values=outside)
-    part = lambda a: jax.lax.slice_in_dim(p, a, a + n, axis=axis)
-    return part(0) + part(1) + part(2)
-  before = take(n - 1, n) if wrap else jnp.full_like(take(0, 1), outside)
-  after = take(0, 1) if wrap else jnp.full_like(take(0, 1), outside)
-  first = before + take(0, 1) + take(1, 2)
-  middle = take(0, n - 2) + take(1, n - 1) + take(2, n)
-  last = take(n - 2, n - 1) + take(n - 1, n) + after
-  return jnp.concatenate([first, middle, last], axis=axis)
 
 
 def box_average(height: jax.Array, config: SimConfig | None = None) -> jax.Array:
@@ -113,15 +84,17 @@ def smooth(config: SimConfig, params: Params, height: jax.Array,
 def boundary_cells(height: jax.Array, config: SimConfig | None = None) -> jax.Array:
   """(H, W) bool: wet cells with at least one dry 4-neighbour (outside is dry; along
   an axis that ``config`` wraps, the neighbour across the seam)."""
-  wrap_x, wrap_y = periodic.wraps(config) if config is not None else (False, False)
-  # Dry neighbours counted as float32 ones (the cell itself is 0 wherever the
-  # result counts) by ``sum3``: the 500^2 step 1.31 -> 1.24 ms against shifted bool
-  # masks of a padded map and a 1x3 max reduce-window (in-process interleaved A/B).
-  # (The 3x3 averages above stay slices of a padded map: written with ``sum3``,
-  # XLA:CPU split them into more passes, and the step was no faster.)
-  dry = jnp.where(height <= 0, 1.0, 0.0)
-  count = sum3(dry, 0, wrap_y, outside=1.0) + sum3(dry, 1, wrap_x, outside=1.0)
-  return (height > 0) & (count > 0)
+  dry = height <= 0  # (a NaN cell is neither wet nor dry, as in the paper's test)
+  if config is None:
+    dry = jnp.pad(dry, 1, constant_values=True)
+  else:
+    dry = periodic.pad1(config, dry, True)
+  # The padded dry mask is written once, one byte a cell (``xla_cpu``:
+  # ``dry_mask_once``), and the test reads its four taps: fused, XLA:CPU
+  # evaluates the pad in the test, a branch per tap.
+  if xla_cpu.ACTIVE.dry_mask_once:
+    dry = _util.computed_once(dry)
+  return (height > 0) & (dry[:-2, 1:-1] | dry[2:, 1:-1] | dry[1:-1, :-2] | dry[1:-1, 2:])
 
 
 def erode(config: SimConfig, params: Params, height: jax.Array,
