@@ -61,10 +61,13 @@ def affinity_map(config: SimConfig, params: Params, key: jax.Array) -> jax.Array
   length = jnp.maximum(params.affinity_correlation / config.cell_size, 1e-6)  # cells
   wx, wy = draws[0] * (math.sqrt(2.0) / length), draws[1] * (math.sqrt(2.0) / length)
   phase = 2.0 * math.pi * jax.scipy.stats.norm.cdf(draws[2])  # uniform in [0, 2 pi)
-  y = jnp.arange(config.height, dtype=jnp.float32)[:, None, None]
-  x = jnp.arange(config.width, dtype=jnp.float32)[None, :, None]
-  field = jnp.cos(wx * x + wy * y + phase)  # (H, W, K)
-  z = math.sqrt(2.0 / k) * functools.reduce(jnp.add, [field[..., i] for i in range(k)])
+  y = jnp.arange(config.height, dtype=jnp.float32)[:, None]
+  x = jnp.arange(config.width, dtype=jnp.float32)[None, :]
+  # One (H, W) term per feature, summed in feature order: XLA fuses the K cosines
+  # into one pass. (Written as one (H, W, K) cosine it kept that array, K = 64
+  # floats a cell: 1.1 GB for init_ensemble of 64 panes of 256^2.)
+  z = math.sqrt(2.0 / k) * functools.reduce(
+      jnp.add, [jnp.cos(wx[i] * x + wy[i] * y + phase[i]) for i in range(k)])
   correlated = jnp.clip(0.5 * (1.0 + jax.lax.erf(z / math.sqrt(2.0))), 0.0, 1.0 - 2.0**-24)
   return jnp.where(params.affinity_correlation > 0, correlated, white)
 

@@ -138,3 +138,20 @@ def test_correlated_affinity_is_uniform_per_cell_and_correlated_over_its_length(
                                   jax.random.key(0)).affinity)
   zw = white - white.mean()
   assert abs(float(np.mean(zw * np.roll(zw, 1, axis=1)) / np.mean(zw * zw))) < 0.05
+
+
+def test_correlated_affinity_keeps_no_grid_per_feature():
+  """The correlated map sums AFFINITY_FEATURES (64) cosines per cell; held as one
+  (H, W, 64) array that is 64 float32 grids of temporaries (1.1 GB for
+  init_ensemble of 64 panes of 256^2). ``init`` compiled for a 64 x 48 pane needs
+  less than 4 grids of temporaries (XLA's own count, ``memory_analysis``)."""
+  from dropsim import state as state_module
+  config = dropsim.SimConfig(height=64, width=48, capacity=8)
+  compiled = jax.jit(dropsim.init, static_argnums=0).lower(
+      config, dropsim.Params(affinity_correlation=1e-2), jax.random.key(0)).compile()
+  analysis = compiled.memory_analysis()
+  if analysis is None:
+    pytest.skip("this backend reports no memory analysis")
+  grid = config.height * config.width * 4
+  assert state_module.AFFINITY_FEATURES == 64
+  assert analysis.temp_size_in_bytes < 4 * grid, analysis.temp_size_in_bytes / grid
