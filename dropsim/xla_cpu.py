@@ -57,9 +57,9 @@ so a GPU run can measure without them:
   (that form had replaced bool masks of a ``jnp.pad`` and a 1x3 max
   reduce-window, the 500^2 step 1.31 -> 1.24 ms). Now the padded bool mask of dry
   cells is written once (``_util.computed_once``: one byte a cell) and the test
-  reads its four taps in the erosion pass itself: the step 0.91 x at 500^2 and
-  0.92 x at 1000^2 (``benchmarks/ab_commits.py``, interleaved in one process;
-  ``benchmarks/README.md``, "Tenth round"). Fused instead, XLA:CPU evaluates the
+  reads its four taps in the erosion pass itself: the step 0.91-0.99 x at 500^2
+  and 0.85-0.94 x at 1000^2 (``benchmarks/ab_commits.py``, interleaved in one
+  process, slow and fast phases; ``benchmarks/README.md``, "Tenth round"). Fused instead, XLA:CPU evaluates the
   pad inside the test, a branch per tap. Exact (the same truth values). Off: the
   same four taps of the pad, fused.
 
