@@ -61,7 +61,8 @@ so a GPU run can measure without them:
   and 0.85-0.94 x at 1000^2 (``benchmarks/ab_commits.py``, interleaved in one
   process, slow and fast phases; ``benchmarks/README.md``, "Tenth round"). Fused instead, XLA:CPU evaluates the
   pad inside the test, a branch per tap. Exact (the same truth values). Off: the
-  same four taps of the pad, fused.
+  same four taps of the pad, fused (as with ``computed_once`` off, which this
+  rewrite goes through).
 
 ``dynamic_pad``
   Smoothing's drained, signed map (§5.2) was padded with ``jnp.pad``. XLA fused

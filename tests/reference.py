@@ -141,14 +141,28 @@ def smooth_and_erode(config, params, height, exempt, ids=None):
   if config.pinned_smoothing:
     s[h <= 0] = 0.0
   s[s < float(params.eps_h) / l] = 0.0
-  out = s.copy()
   keep = math.exp(-float(params.erosion_speed) * dt / l)
+  return np.where(boundary_cells(s) & ~np.asarray(exempt, bool), s * keep, s)
+
+
+def boundary_cells(h, wrap_x=False, wrap_y=False):
+  """§5.2 (NOTES.md): wet cells with a dry 4-neighbour. Beyond an edge is dry; along
+  a wrapped axis the neighbour is the cell across the seam. A NaN cell is neither
+  wet nor dry."""
+  h = np.asarray(h)
+  H, W = h.shape
+  out = np.zeros(h.shape, bool)
   for y in range(H):
     for x in range(W):
-      if s[y, x] > 0 and not exempt[y, x]:
-        nbrs = [(y - 1, x), (y + 1, x), (y, x - 1), (y, x + 1)]
-        if any(not (0 <= yy < H and 0 <= xx < W) or s[yy, xx] <= 0 for yy, xx in nbrs):
-          out[y, x] = s[y, x] * keep
+      if not h[y, x] > 0:
+        continue
+      for yy, xx in ((y - 1, x), (y + 1, x), (y, x - 1), (y, x + 1)):
+        if wrap_y:
+          yy %= H
+        if wrap_x:
+          xx %= W
+        if not (0 <= yy < H and 0 <= xx < W) or h[yy, xx] <= 0:
+          out[y, x] = True
   return out
 
 

@@ -656,8 +656,7 @@ def test_boundary_cells_by_hand():
 def test_boundary_cells_read_across_a_seam_with_either_switch(wrap_x, wrap_y, once):
   """A wrapped axis has no edge: its neighbour beyond is the cell across the seam;
   an unwrapped one's is dry. The same cells with ``xla_cpu``'s ``dry_mask_once``
-  on or off. The expectation: a dry-neighbour test written with np.roll and edges
-  set by hand."""
+  on or off. The expectation: ``reference.boundary_cells``, cell by cell."""
   from dropsim import xla_cpu
   import dataclasses
   rng = np.random.default_rng(3)
@@ -666,17 +665,7 @@ def test_boundary_cells_read_across_a_seam_with_either_switch(wrap_x, wrap_y, on
   h[0, :] = h[-1, :] = 0.7  # and along both y edges
   h[-2, 1:-1] = 0.0
   h[4, 3] = np.nan  # neither wet nor dry
-  dry = h <= 0
-  any_dry = np.zeros(h.shape, bool)
-  for axis, wraps in ((0, wrap_y), (1, wrap_x)):
-    for shift in (1, -1):
-      nb = np.roll(dry, shift, axis)
-      if not wraps:  # the row (column) rolled in from the far edge is beyond the pane
-        edge = [slice(None)] * 2
-        edge[axis] = 0 if shift == 1 else -1
-        nb[tuple(edge)] = True
-      any_dry |= nb
-  want = (h > 0) & any_dry
+  want = reference.boundary_cells(h, wrap_x, wrap_y)
   config = dropsim.SimConfig(height=9, width=7, capacity=4, wrap_x=wrap_x, wrap_y=wrap_y)
   before = xla_cpu.configure(dry_mask_once=once)
   try:
